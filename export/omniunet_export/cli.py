@@ -1,0 +1,83 @@
+"""``omniunet-export``: checkpoint -> verified ONNX. Thin over :func:`exporter.export_onnx`.
+
+Imports torch only after the arguments are parsed, so ``--help`` works without it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+from pathlib import Path
+
+from omniunet_edge.contract import DEFAULT_HEIGHT, DEFAULT_OPSET, DEFAULT_WIDTH
+from omniunet_edge.errors import OmniUnetError
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="omniunet-export",
+        description="Export an OmniUnet checkpoint (plain state_dict of the published training code)"
+        " to a fixed-size, self-contained ONNX file, verified against PyTorch.",
+    )
+    p.add_argument("checkpoint", nargs="?", type=Path, help="checkpoint (.pt/.pth); omit with --untrained")
+    p.add_argument("-o", "--output", type=Path, help="output .onnx (default: next to the checkpoint)")
+    p.add_argument("--height", type=int, default=DEFAULT_HEIGHT, help="input height (default %(default)s)")
+    p.add_argument("--width", type=int, default=DEFAULT_WIDTH, help="input width (default %(default)s)")
+    p.add_argument("--classes", type=Path, help="class file, one 'index name r g b [cost]' a line (default: BASEPROD)")
+    p.add_argument("--opset", type=int, default=DEFAULT_OPSET, help="ONNX opset (default %(default)s)")
+    p.add_argument("--no-verify", action="store_true", help="skip the ONNX Runtime vs PyTorch comparison")
+    p.add_argument("--untrained", action="store_true", help="no checkpoint: published architecture, seeded random weights")
+    p.add_argument(
+        "--extra-modality",
+        choices=("depth", "thermal"),
+        help="sensor of the one extra tokenizer of a max_channels=4 checkpoint",
+    )
+    return p
+
+
+def default_output(args: argparse.Namespace) -> Path:
+    if args.untrained:
+        return Path(f"omniunet_untrained_{args.height}x{args.width}.onnx")
+    return args.checkpoint.with_name(f"{args.checkpoint.stem}_{args.height}x{args.width}.onnx")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if (args.checkpoint is None) == (not args.untrained):
+        parser.error("give a CHECKPOINT or --untrained (exactly one)")
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("%(message)s"))
+    ours = logging.getLogger("omniunet_export")
+    ours.addHandler(handler)
+    ours.setLevel(logging.INFO)
+    try:
+        from .exporter import export_onnx
+    except ImportError as exc:
+        print(f"omniunet-export: needs the export extra (pip install 'omniunet-edge[export]'): {exc}", file=sys.stderr)
+        return 1
+    out = args.output or default_output(args)
+    t0 = time.perf_counter()
+    try:
+        path = export_onnx(
+            args.checkpoint,
+            out,
+            height=args.height,
+            width=args.width,
+            classes=args.classes,
+            opset=args.opset,
+            verify=not args.no_verify,
+            untrained=args.untrained,
+            extra_modality=args.extra_modality,
+        )
+    except OmniUnetError as exc:
+        print(f"omniunet-export: {exc}", file=sys.stderr)
+        return 1
+    print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB) in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

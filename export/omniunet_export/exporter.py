@@ -1,0 +1,270 @@
+"""Checkpoint -> verified, fixed-shape, self-contained ONNX file.
+
+The legacy TorchScript exporter turns the decoder's ``diff // 2`` into an ONNX integer
+division that truncates instead of flooring, cropping the wrong side; this module uses the
+dynamo exporter at a fixed input size, checks that no ``Shape`` node survived, and compares
+the file under ONNX Runtime against PyTorch before it is kept.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import os
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import onnx
+import torch
+
+from omniunet_edge import contract
+from omniunet_edge.contract import ModelInfo, TerrainClass
+from omniunet_edge.errors import ExportError
+
+from . import __version__
+from .checkpoint import load_checkpoint
+from .model import OmniUnet, OmniUnetConfig, fix_input_size
+from .reference import rule_input
+from .wrapper import SegmentationGraph, reference_postprocess
+
+log = logging.getLogger(__name__)
+
+#: Verification passes when every logit is within ATOL + RTOL * |reference| ...
+VERIFY_ATOL = 1e-3
+VERIFY_RTOL = 1e-3
+#: ... and at least this fraction of labels equals PyTorch's.
+VERIFY_MIN_AGREEMENT = 0.999
+UNTRAINED_SEED = 0
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """ONNX Runtime against PyTorch on one input."""
+
+    name: str
+    max_abs_diff: float
+    mean_abs_diff: float
+    within_tolerance: bool
+    label_agreement: float
+
+
+@dataclass(frozen=True)
+class VerifyReport:
+    comparisons: tuple[Comparison, ...]
+
+    @property
+    def passed(self) -> bool:
+        return all(c.within_tolerance and c.label_agreement >= VERIFY_MIN_AGREEMENT for c in self.comparisons)
+
+    def lines(self) -> list[str]:
+        out = [
+            f"{c.name}: max |dlogit| {c.max_abs_diff:.3g}, mean {c.mean_abs_diff:.3g},"
+            f" labels {100 * c.label_agreement:.3f}% equal"
+            + ("" if c.within_tolerance and c.label_agreement >= VERIFY_MIN_AGREEMENT else "  <-- FAIL")
+            for c in self.comparisons
+        ]
+        out.append(
+            f"verification {'passed' if self.passed else 'FAILED'} (needs |dlogit| <= {VERIFY_ATOL:g} +"
+            f" {VERIFY_RTOL:g}*|logit| and >= {100 * VERIFY_MIN_AGREEMENT:g}% equal labels)"
+        )
+        return out
+
+
+def untrained_model(cfg: OmniUnetConfig | None = None, seed: int = UNTRAINED_SEED) -> OmniUnet:
+    """The published architecture with seeded random weights (PyTorch's default init)."""
+    torch.manual_seed(seed)
+    return OmniUnet(cfg).eval()
+
+
+def modality_subsets(present: Sequence[str]) -> list[tuple[float, float, float]]:
+    """Every non-empty subset of the checkpoint's sensors, as ``modalities`` weights."""
+    subsets = []
+    for r in range(len(present), 0, -1):
+        for combo in itertools.combinations(present, r):
+            subsets.append(tuple(1.0 if m in combo else 0.0 for m in contract.MODALITIES))
+    return subsets  # type: ignore[return-value]
+
+
+def verify_onnx(path: str | Path, model: OmniUnet, height: int, width: int) -> VerifyReport:
+    """Run the ONNX file under ONNX Runtime CPU and compare it with ``model`` in PyTorch.
+
+    Inputs: the fixture's deterministic pattern under every modality subset the checkpoint
+    has, and a seeded uniform random frame with every modality.
+    """
+    import onnxruntime as ort
+
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    pattern = rule_input(height, width)
+    noise = np.random.default_rng(0).random((1, 5, height, width), dtype=np.float32)
+    cases = [(f"pattern {m}", pattern, m) for m in modality_subsets(model.cfg.modalities)]
+    cases.append(("random (1, 1, 1)", noise, (1.0, 1.0, 1.0)))
+    comparisons = []
+    for name, image, weights in cases:
+        mod = np.asarray(weights, dtype=np.float32)
+        logits, labels, _ = sess.run(
+            list(contract.OUTPUT_NAMES), {contract.INPUT_IMAGE: image, contract.INPUT_MODALITIES: mod}
+        )
+        with torch.no_grad():
+            ref = model(torch.from_numpy(image), torch.from_numpy(mod))
+            ref_labels = reference_postprocess(ref, height, width).numpy()
+        ref = ref.numpy()
+        diff = np.abs(logits - ref)
+        comparisons.append(
+            Comparison(
+                name=name,
+                max_abs_diff=float(diff.max()),
+                mean_abs_diff=float(diff.mean()),
+                within_tolerance=bool(np.all(diff <= VERIFY_ATOL + VERIFY_RTOL * np.abs(ref))),
+                label_agreement=float(np.mean(labels[0] == ref_labels)),
+            )
+        )
+    return VerifyReport(tuple(comparisons))
+
+
+def check_graph(proto: onnx.ModelProto, height: int, width: int, n_classes: int) -> None:
+    """The contract's static-shape promises: exact I/O signature, no ``Shape`` node."""
+    shape_ops = sorted({n.op_type for n in proto.graph.node if n.op_type in ("Shape", "Size")})
+    if shape_ops:
+        raise ExportError(f"exported graph still computes shapes at run time ({', '.join(shape_ops)} nodes)")
+    expected = contract.io_signature(height, width, n_classes)
+    found = {}
+    for v in itertools.chain(proto.graph.input, proto.graph.output):
+        tt = v.type.tensor_type
+        dtype = onnx.helper.tensor_dtype_to_np_dtype(tt.elem_type).name
+        found[v.name] = (dtype, tuple(d.dim_value if d.HasField("dim_value") else d.dim_param for d in tt.shape.dim))
+    if found != expected:
+        raise ExportError(f"exported signature {found} differs from the contract {expected}")
+
+
+def _resolve_classes(classes: str | Path | Sequence[TerrainClass] | None, n_classes: int) -> tuple[TerrainClass, ...]:
+    if classes is None:
+        table = contract.BASEPROD_CLASSES
+    elif isinstance(classes, (str, Path)):
+        try:
+            table = contract.parse_class_file(classes)
+        except (OSError, ValueError) as exc:
+            raise ExportError(f"cannot read class file: {exc}") from None
+    else:
+        table = tuple(classes)
+    if len(table) != n_classes:
+        raise ExportError(
+            f"the checkpoint has {n_classes} classes but the class table has {len(table)};"
+            " pass a matching --classes file"
+        )
+    return table
+
+
+def export_onnx(
+    checkpoint: str | Path | Mapping[str, object] | None,
+    out_path: str | Path,
+    *,
+    height: int = contract.DEFAULT_HEIGHT,
+    width: int = contract.DEFAULT_WIDTH,
+    classes: str | Path | Sequence[TerrainClass] | None = None,
+    opset: int = contract.DEFAULT_OPSET,
+    verify: bool = True,
+    untrained: bool = False,
+    extra_modality: str | None = None,
+    untrained_config: OmniUnetConfig | None = None,
+) -> Path:
+    """Export an OmniUnet checkpoint to one self-contained, verified ONNX file.
+
+    Args:
+        checkpoint: path of a checkpoint of the published training code, or a state_dict;
+            None together with ``untrained=True``.
+        out_path: where the ``.onnx`` file goes. It is written atomically: a failed export
+            or verification leaves no file there.
+        height, width: the fixed input size, (720, 900) in the published setting.
+        classes: class table; a path in the published ``index name r g b [cost]`` format,
+            a sequence of :class:`TerrainClass`, or None for BASEPROD.
+        opset: ONNX opset of the graph.
+        verify: compare ONNX Runtime against PyTorch and refuse a file that disagrees.
+        untrained: no checkpoint: the architecture with seeded random weights, marked
+            untrained in the metadata.
+        extra_modality: ``"depth"`` or ``"thermal"`` for a checkpoint with one extra
+            tokenizer (``max_channels=4``).
+        untrained_config: architecture for ``untrained`` (default: the published one).
+
+    Raises:
+        CheckpointError: the checkpoint cannot be loaded.
+        ExportError: export, graph check or verification failed.
+    """
+    if height < 1 or width < 1:
+        raise ExportError(f"input size must be positive, got {height}x{width}")
+    if untrained:
+        if checkpoint is not None:
+            raise ExportError("give either a checkpoint or untrained=True, not both")
+        model, sha = untrained_model(untrained_config), None
+    else:
+        if checkpoint is None:
+            raise ExportError("no checkpoint given (use untrained=True for random weights)")
+        loaded = load_checkpoint(checkpoint, extra_modality=extra_modality)
+        model, sha = loaded.model, loaded.sha256
+    cfg = model.cfg
+    info = ModelInfo(
+        contract_version=contract.CONTRACT_VERSION,
+        height=height,
+        width=width,
+        classes=_resolve_classes(classes, cfg.n_classes),
+        modalities=cfg.modalities,
+        untrained=untrained,
+        checkpoint_sha256=sha,
+        exporter=f"omniunet-export {__version__} (torch {torch.__version__}, onnx {onnx.__version__})",
+        opset=opset,
+    )
+
+    out = Path(out_path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.{os.getpid()}.partial")
+    t0 = time.perf_counter()
+    try:
+        proto = _export_proto(model, height, width, opset)
+        check_graph(proto, height, width, cfg.n_classes)
+        proto.producer_name = contract.PRODUCER_NAME
+        proto.producer_version = __version__
+        onnx.helper.set_model_props(proto, info.to_metadata())
+        onnx.save(proto, tmp, save_as_external_data=False)
+        del proto
+        onnx.checker.check_model(str(tmp), full_check=True)
+        log.info("exported %dx%d in %.1f s: %.1f MB", height, width, time.perf_counter() - t0, tmp.stat().st_size / 1e6)
+        if verify:
+            report = verify_onnx(tmp, model, height, width)
+            for line in report.lines():
+                log.info("verify: %s", line)
+            if not report.passed:
+                raise ExportError("ONNX Runtime disagrees with PyTorch:\n  " + "\n  ".join(report.lines()))
+        os.replace(tmp, out)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return out
+
+
+def _export_proto(model: OmniUnet, height: int, width: int, opset: int) -> onnx.ModelProto:
+    graph = SegmentationGraph(fix_input_size(model, height, width), height, width).eval()
+    image = torch.from_numpy(rule_input(height, width))
+    modalities = torch.ones(len(contract.MODALITIES))
+    try:
+        with torch.no_grad():
+            program = torch.onnx.export(
+                graph,
+                (image, modalities),
+                input_names=list(contract.INPUT_NAMES),
+                output_names=list(contract.OUTPUT_NAMES),
+                opset_version=opset,
+                dynamo=True,
+                optimize=True,
+                verbose=False,
+            )
+    except Exception as exc:  # the exporter raises many unrelated types
+        raise ExportError(f"torch.onnx.export failed: {type(exc).__name__}: {exc}") from exc
+    finally:
+        model.trunk.layers.apply(_unfix)
+    return program.model_proto
+
+
+def _unfix(module: torch.nn.Module) -> None:
+    if hasattr(module, "fixed_bias"):
+        module.fixed_bias = None

@@ -1,0 +1,284 @@
+"""The ONNX contract between ``omniunet-export`` and the runtime.
+
+This module is the single owner of everything both sides must agree on: graph input and
+output names, shapes and dtypes, the metadata keys stored in ``metadata_props``, the default
+class table, and the normalisation and registration constants. The exporter writes models
+with it, the runtime reads them with it; nothing else hard-codes these values.
+
+Contract version 1:
+
+============== ======= ====================== =============================================
+name           dtype   shape                  meaning
+============== ======= ====================== =============================================
+``image``      float32 ``(1, 5, H, W)``       R, G, B, D, T, each normalised to [0, 1]
+``modalities`` float32 ``(3,)``               token weights for RGB, depth, thermal
+``logits``     float32 ``(1, C, ⌈H/4⌉, ⌈W/4⌉)`` raw decoder output
+``labels``     uint8   ``(1, H, W)``          argmax after bicubic resize to (H, W)
+``confidence`` float32 ``(1, H, W)``          max softmax probability after the resize
+============== ======= ====================== =============================================
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .errors import ModelError
+
+CONTRACT_VERSION = 1
+PRODUCER_NAME = "omniunet-export"
+
+INPUT_IMAGE = "image"
+INPUT_MODALITIES = "modalities"
+OUTPUT_LOGITS = "logits"
+OUTPUT_LABELS = "labels"
+OUTPUT_CONFIDENCE = "confidence"
+INPUT_NAMES = (INPUT_IMAGE, INPUT_MODALITIES)
+OUTPUT_NAMES = (OUTPUT_LOGITS, OUTPUT_LABELS, OUTPUT_CONFIDENCE)
+
+CHANNELS = ("R", "G", "B", "D", "T")
+#: The three sensors, in the order of the ``modalities`` input.
+MODALITIES = ("rgb", "depth", "thermal")
+#: Input channels each sensor occupies in ``image``.
+MODALITY_CHANNELS = {"rgb": (0, 1, 2), "depth": (3,), "thermal": (4,)}
+
+#: The size the published network was trained and evaluated at (H, W).
+DEFAULT_HEIGHT = 720
+DEFAULT_WIDTH = 900
+#: The decoder's output stride.
+OUTPUT_STRIDE = 4
+#: ONNX opset the exporter writes unless told otherwise.
+DEFAULT_OPSET = 20
+
+# Metadata keys (ONNX metadata_props). Values are strings; structured values are JSON.
+KEY_CONTRACT = "omniunet.contract_version"
+KEY_CLASSES = "omniunet.classes"
+KEY_INPUT_SIZE = "omniunet.input_size"
+KEY_MODALITIES = "omniunet.modalities"
+KEY_NORMALISATION = "omniunet.normalisation"
+KEY_REGISTRATION_CROP = "omniunet.registration_crop"
+KEY_UNTRAINED = "omniunet.untrained"
+KEY_CHECKPOINT_SHA256 = "omniunet.checkpoint_sha256"
+KEY_EXPORTER = "omniunet.exporter"
+KEY_OPSET = "omniunet.opset"
+REQUIRED_KEYS = (
+    KEY_CONTRACT,
+    KEY_CLASSES,
+    KEY_INPUT_SIZE,
+    KEY_MODALITIES,
+    KEY_NORMALISATION,
+    KEY_REGISTRATION_CROP,
+    KEY_UNTRAINED,
+)
+
+
+@dataclass(frozen=True)
+class TerrainClass:
+    """One output class: its index, name, display colour (RGB) and traversal cost."""
+
+    index: int
+    name: str
+    color: tuple[int, int, int]
+    cost: float | None = None
+
+
+#: The BASEPROD table of the published code (pipeline.md). The paper calls 5 "Gravel"
+#: and 7 "Bush".
+BASEPROD_CLASSES: tuple[TerrainClass, ...] = (
+    TerrainClass(0, "Void", (0, 0, 0), 0),
+    TerrainClass(1, "Compact", (234, 182, 118), 20),
+    TerrainClass(2, "Grass", (91, 159, 74), 30),
+    TerrainClass(3, "Bedrock", (139, 128, 0), 50),
+    TerrainClass(4, "Sandy", (192, 64, 0), 10),
+    TerrainClass(5, "Pebble", (115, 147, 179), 50),
+    TerrainClass(6, "Rock", (229, 228, 226), 50),
+    TerrainClass(7, "Vegetation", (116, 216, 16), 254),
+)
+
+
+@dataclass(frozen=True)
+class Normalisation:
+    """How raw sensor values become the network's [0, 1] channels (pipeline.md)."""
+
+    rgb_scale: float = 255.0
+    depth_clamp: tuple[float, float] = (0.0, 10.0)
+    thermal_clamp: tuple[float, float] = (0.0, 50.0)
+    per_image_minmax: bool = True
+
+    def to_json(self) -> str:
+        return json.dumps(
+            {
+                "channels": list(CHANNELS),
+                "rgb_scale": self.rgb_scale,
+                "depth_clamp_m": list(self.depth_clamp),
+                "thermal_clamp_c": list(self.thermal_clamp),
+                "per_image_minmax": self.per_image_minmax,
+            }
+        )
+
+    @classmethod
+    def from_json(cls, text: str) -> Normalisation:
+        d = json.loads(text)
+        return cls(
+            rgb_scale=float(d["rgb_scale"]),
+            depth_clamp=(float(d["depth_clamp_m"][0]), float(d["depth_clamp_m"][1])),
+            thermal_clamp=(float(d["thermal_clamp_c"][0]), float(d["thermal_clamp_c"][1])),
+            per_image_minmax=bool(d["per_image_minmax"]),
+        )
+
+
+#: Columns kept after registration: ``frame[:, 200:1100]`` of the 1280-wide RealSense grid.
+DEFAULT_CROP = (200, 1100)
+
+
+def logits_shape(height: int, width: int, n_classes: int) -> tuple[int, int, int, int]:
+    """Shape of the ``logits`` output for an input of ``(height, width)``."""
+    return (1, n_classes, math.ceil(height / OUTPUT_STRIDE), math.ceil(width / OUTPUT_STRIDE))
+
+
+def io_signature(height: int, width: int, n_classes: int) -> dict[str, tuple[str, tuple[int, ...]]]:
+    """Name -> (numpy dtype name, shape) of every graph input and output."""
+    return {
+        INPUT_IMAGE: ("float32", (1, len(CHANNELS), height, width)),
+        INPUT_MODALITIES: ("float32", (len(MODALITIES),)),
+        OUTPUT_LOGITS: ("float32", logits_shape(height, width, n_classes)),
+        OUTPUT_LABELS: ("uint8", (1, height, width)),
+        OUTPUT_CONFIDENCE: ("float32", (1, height, width)),
+    }
+
+
+def parse_class_file(path: str | Path) -> tuple[TerrainClass, ...]:
+    """Read the published class-file format, one class a line: ``index name r g b [cost]``.
+
+    Blank lines and lines starting with ``#`` are skipped. Indices must run 0..C-1.
+
+    Raises:
+        ValueError: a line does not follow the format, or the indices are not 0..C-1.
+    """
+    classes = []
+    for lineno, raw in enumerate(Path(path).read_text().splitlines(), 1):
+        line = raw.strip()
+        if not line or line.startswith("#"):
+            continue
+        parts = line.split()
+        if len(parts) not in (5, 6):
+            raise ValueError(
+                f"{path}:{lineno}: expected 'index name r g b [cost]', got {raw!r}"
+            )
+        try:
+            index = int(parts[0])
+            color = (int(parts[2]), int(parts[3]), int(parts[4]))
+            cost = float(parts[5]) if len(parts) == 6 else None
+        except ValueError as exc:
+            raise ValueError(f"{path}:{lineno}: {exc} in {raw!r}") from None
+        if not all(0 <= c <= 255 for c in color):
+            raise ValueError(f"{path}:{lineno}: colour components must be 0..255, got {color}")
+        classes.append(TerrainClass(index, parts[1], color, cost))
+    indices = [c.index for c in classes]
+    if indices != list(range(len(classes))):
+        raise ValueError(f"{path}: class indices must be 0..{len(classes) - 1} in order, got {indices}")
+    return tuple(classes)
+
+
+def _classes_to_json(classes: Sequence[TerrainClass]) -> str:
+    return json.dumps(
+        [{"index": c.index, "name": c.name, "color": list(c.color), "cost": c.cost} for c in classes]
+    )
+
+
+def _classes_from_json(text: str) -> tuple[TerrainClass, ...]:
+    return tuple(
+        TerrainClass(int(d["index"]), str(d["name"]), tuple(int(v) for v in d["color"]), d["cost"])
+        for d in json.loads(text)
+    )
+
+
+@dataclass(frozen=True)
+class ModelInfo:
+    """What the contract metadata of one exported model says."""
+
+    contract_version: int
+    height: int
+    width: int
+    classes: tuple[TerrainClass, ...]
+    modalities: tuple[str, ...]
+    normalisation: Normalisation = field(default_factory=Normalisation)
+    crop: tuple[int, int] = DEFAULT_CROP
+    untrained: bool = False
+    checkpoint_sha256: str | None = None
+    exporter: str | None = None
+    opset: int | None = None
+
+    @property
+    def n_classes(self) -> int:
+        return len(self.classes)
+
+    def to_metadata(self) -> dict[str, str]:
+        """The ``metadata_props`` entries that describe this model."""
+        meta = {
+            KEY_CONTRACT: str(self.contract_version),
+            KEY_CLASSES: _classes_to_json(self.classes),
+            KEY_INPUT_SIZE: json.dumps([self.height, self.width]),
+            KEY_MODALITIES: json.dumps(list(self.modalities)),
+            KEY_NORMALISATION: self.normalisation.to_json(),
+            KEY_REGISTRATION_CROP: json.dumps({"columns": list(self.crop)}),
+            KEY_UNTRAINED: "true" if self.untrained else "false",
+        }
+        if self.checkpoint_sha256 is not None:
+            meta[KEY_CHECKPOINT_SHA256] = self.checkpoint_sha256
+        if self.exporter is not None:
+            meta[KEY_EXPORTER] = self.exporter
+        if self.opset is not None:
+            meta[KEY_OPSET] = str(self.opset)
+        return meta
+
+    @classmethod
+    def from_metadata(cls, meta: Mapping[str, str]) -> ModelInfo:
+        """Parse ``metadata_props``.
+
+        Raises:
+            ModelError: a key is missing or malformed, or the contract version is unknown.
+        """
+        missing = [k for k in REQUIRED_KEYS if k not in meta]
+        if missing:
+            raise ModelError(
+                f"not an OmniUnet export: metadata lacks {', '.join(missing)}"
+                f" (has {sorted(meta) or 'no metadata'})"
+            )
+        try:
+            version = int(meta[KEY_CONTRACT])
+        except ValueError:
+            raise ModelError(f"contract version must be an integer, got {meta[KEY_CONTRACT]!r}") from None
+        if version != CONTRACT_VERSION:
+            raise ModelError(
+                f"model uses OmniUnet contract version {version}; this runtime reads version"
+                f" {CONTRACT_VERSION}. Re-export the model with a matching omniunet-export."
+            )
+        try:
+            height, width = (int(v) for v in json.loads(meta[KEY_INPUT_SIZE]))
+            modalities = tuple(str(m) for m in json.loads(meta[KEY_MODALITIES]))
+            crop_cols = json.loads(meta[KEY_REGISTRATION_CROP])["columns"]
+            info = cls(
+                contract_version=version,
+                height=height,
+                width=width,
+                classes=_classes_from_json(meta[KEY_CLASSES]),
+                modalities=modalities,
+                normalisation=Normalisation.from_json(meta[KEY_NORMALISATION]),
+                crop=(int(crop_cols[0]), int(crop_cols[1])),
+                untrained=meta[KEY_UNTRAINED] == "true",
+                checkpoint_sha256=meta.get(KEY_CHECKPOINT_SHA256),
+                exporter=meta.get(KEY_EXPORTER),
+                opset=int(meta[KEY_OPSET]) if KEY_OPSET in meta else None,
+            )
+        except (ValueError, KeyError, TypeError, IndexError) as exc:
+            raise ModelError(f"malformed OmniUnet metadata: {type(exc).__name__}: {exc}") from None
+        unknown = [m for m in info.modalities if m not in MODALITIES]
+        if unknown or "rgb" not in info.modalities:
+            raise ModelError(f"metadata modalities must include 'rgb' and be among {MODALITIES}, got {modalities}")
+        if info.n_classes < 1:
+            raise ModelError("metadata lists no classes")
+        return info

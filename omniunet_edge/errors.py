@@ -1,0 +1,36 @@
+"""Error types of omniunet-edge.
+
+Every error the library raises on purpose derives from :class:`OmniUnetError`, so an
+embedding process can catch one class and keep running. Messages say what was expected and
+what arrived.
+"""
+
+from __future__ import annotations
+
+
+class OmniUnetError(Exception):
+    """Base class of every error omniunet-edge raises on purpose."""
+
+
+class InputError(OmniUnetError, ValueError):
+    """A frame or argument handed to the runtime is not what the model needs."""
+
+
+class ModelError(OmniUnetError):
+    """A model file is missing, corrupt, or not an OmniUnet export of a known contract."""
+
+
+class CalibrationError(OmniUnetError, ValueError):
+    """A calibration (intrinsics, extrinsics, crop) is malformed or inconsistent."""
+
+
+class CheckpointError(OmniUnetError):
+    """A PyTorch checkpoint cannot be turned into the published OmniUnet."""
+
+
+class ExportError(OmniUnetError):
+    """The ONNX export failed or its verification against PyTorch did not pass."""
+
+
+class ProviderError(OmniUnetError):
+    """An ONNX Runtime execution provider was requested that this build does not have."""
