@@ -6,7 +6,7 @@ import os
 from pathlib import Path
 
 import pytest
-import torch
+torch = pytest.importorskip("torch")
 
 from omniunet_edge.errors import CheckpointError
 from omniunet_export.checkpoint import load_checkpoint

@@ -9,7 +9,7 @@ import numpy as np
 import onnx
 import onnxruntime as ort
 import pytest
-import torch
+torch = pytest.importorskip("torch")
 
 from omniunet_edge import contract
 from omniunet_edge.contract import ModelInfo, TerrainClass

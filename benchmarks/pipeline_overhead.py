@@ -1,0 +1,91 @@
+"""End-to-end Segmenter time against the bare ``session.run``, and registration speed.
+
+    .venv/bin/python benchmarks/pipeline_overhead.py [--model M.onnx] [--pairs 5]
+
+Runs on the synthetic 1280x720 + 640x480 sample with the MaRTA calibration. The two sides
+are interleaved (bare, pipeline, bare, ...) in one process so neither is favoured by
+warm-up or load; the ratio is median(pipeline) / median(bare). Registration is timed on its
+own, against the per-pixel loop of the published code on a 40-row band (scaled to a frame).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import statistics
+import time
+
+import numpy as np
+
+from omniunet_edge import contract
+from omniunet_edge.calibration import MARTA
+from omniunet_edge.cli import ensure_untrained_model
+from omniunet_edge.normalise import normalise
+from omniunet_edge.registration import Registrar
+from omniunet_edge.sample import synthetic_scene
+from omniunet_edge.segmenter import Segmenter
+
+
+def per_pixel_loop(cal, thermal, depth, rows):
+    d_, t_ = cal.depth, cal.thermal
+    tx, ty, tz = cal.translation
+    out = np.zeros((rows, cal.crop[1] - cal.crop[0]), dtype=thermal.dtype)
+    for r in range(rows):
+        for c in range(cal.crop[0], cal.crop[1]):
+            d = float(depth[r, c])
+            x = (c - d_.cx) * d / d_.fx + tx
+            y = (r - d_.cy) * d / d_.fy + ty
+            z = d + tz
+            u = x * t_.fx / z + t_.cx
+            v = y * t_.fy / z + t_.cy
+            if 1 <= u <= t_.width and 1 <= v <= t_.height:
+                out[r, c - cal.crop[0]] = thermal[math.floor(v), math.floor(u)]
+    return out
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("--model", help="exported .onnx at 720x900 (default: the cached untrained export)")
+    p.add_argument("--pairs", type=int, default=5)
+    args = p.parse_args()
+    model = args.model or str(ensure_untrained_model())
+    scene = synthetic_scene(MARTA)
+
+    reg = Registrar(MARTA)
+    reg_ms = []
+    for _ in range(20):
+        t0 = time.perf_counter()
+        reg.register(scene.thermal, scene.depth.astype(np.float64))
+        reg_ms.append((time.perf_counter() - t0) * 1e3)
+    band = 40
+    t0 = time.perf_counter()
+    per_pixel_loop(MARTA, scene.thermal, scene.depth, band)
+    loop_ms = (time.perf_counter() - t0) * 1e3 * MARTA.depth.height / band
+    print(f"registration 1280x720 -> 720x900 (incl. depth to float64): median {statistics.median(reg_ms):.1f} ms,"
+          f" per-pixel loop {loop_ms:.0f} ms (scaled from {band} rows): {loop_ms / statistics.median(reg_ms):.0f}x")
+
+    seg = Segmenter(model, device="cpu")
+    sess = seg._session  # the same session, run bare
+    d = reg.crop(scene.depth)
+    norm = normalise(np.ascontiguousarray(reg.crop(scene.rgb)), d, reg.register(scene.thermal, scene.depth.astype(np.float64)))
+    feeds = {contract.INPUT_IMAGE: norm.image, contract.INPUT_MODALITIES: norm.modalities}
+    wanted = [contract.OUTPUT_LABELS, contract.OUTPUT_CONFIDENCE]
+    sess.run(wanted, feeds)
+    seg.segment(scene.rgb, scene.depth, scene.thermal)
+    bare, full = [], []
+    for _ in range(args.pairs):
+        t0 = time.perf_counter()
+        sess.run(wanted, feeds)
+        bare.append((time.perf_counter() - t0) * 1e3)
+        t0 = time.perf_counter()
+        seg.segment(scene.rgb, scene.depth, scene.thermal)
+        full.append((time.perf_counter() - t0) * 1e3)
+    mb, mf = statistics.median(bare), statistics.median(full)
+    print(f"bare session.run: median {mb:.0f} ms; Segmenter.segment on raw frames: median {mf:.0f} ms;"
+          f" ratio {mf / mb:.3f} ({args.pairs} interleaved pairs, {seg.providers[0]}, {seg.info.height}x{seg.info.width})")
+    st = seg.stats()
+    print("stages (ms, median over pipeline runs): " + ", ".join(f"{k} {v['p50']:.1f}" for k, v in st.items()))
+
+
+if __name__ == "__main__":
+    main()

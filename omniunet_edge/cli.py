@@ -1,0 +1,166 @@
+"""``omniunet-segment``: frames in, coloured terrain map out. Thin over :class:`Segmenter`.
+
+With no frames it runs on the built-in synthetic sample; with no model it uses a cached
+untrained export, made through ``omniunet-export`` when the export extra is installed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from .contract import DEFAULT_HEIGHT, DEFAULT_WIDTH
+from .errors import InputError, ModelError, OmniUnetError
+from .providers import default_cache_dir
+
+log = logging.getLogger("omniunet_edge")
+
+
+def read_frame(path: Path, kind: str) -> NDArray:
+    """Read one frame: PNG/JPG (colour as RGB; 16-bit PNG depth stays uint16), CSV
+    (comma-separated, the BASEPROD ``<id>d.csv``/``<id>t.csv``) or NPY.
+
+    Raises:
+        InputError: missing, unreadable or unsupported file.
+    """
+    if not path.is_file():
+        raise InputError(f"{kind} file {path} does not exist")
+    suffix = path.suffix.lower()
+    try:
+        if suffix == ".npy":
+            return np.load(path, allow_pickle=False)
+        if suffix == ".csv":
+            return np.loadtxt(path, delimiter=",", dtype=np.float64, ndmin=2)
+    except (ValueError, OSError) as exc:
+        raise InputError(f"cannot read {kind} file {path}: {exc}") from None
+    if suffix in (".png", ".jpg", ".jpeg", ".tif", ".tiff"):
+        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if img is None:
+            raise InputError(f"cannot decode {kind} image {path}")
+        if img.ndim == 3:
+            if kind != "rgb":
+                raise InputError(f"{kind} image {path} has {img.shape[2]} channels; expected one")
+            return cv2.cvtColor(img, cv2.COLOR_BGRA2RGB if img.shape[2] == 4 else cv2.COLOR_BGR2RGB)
+        if kind == "rgb":
+            raise InputError(f"RGB image {path} has one channel; expected 3")
+        return img
+    raise InputError(f"{kind} file {path}: unsupported format {suffix or '(none)'}; use PNG, JPG, CSV or NPY")
+
+
+def untrained_model_path(height: int = DEFAULT_HEIGHT, width: int = DEFAULT_WIDTH) -> Path:
+    return default_cache_dir() / "models" / f"omniunet_untrained_{height}x{width}.onnx"
+
+
+def ensure_untrained_model(height: int = DEFAULT_HEIGHT, width: int = DEFAULT_WIDTH) -> Path:
+    """The cached untrained export, made on first use through the exporter.
+
+    Raises:
+        ModelError: not cached and the export extra (torch) is not installed.
+    """
+    path = untrained_model_path(height, width)
+    if path.is_file():
+        return path
+    try:
+        from omniunet_export.exporter import export_onnx  # torch: only when needed
+    except ImportError as exc:
+        raise ModelError(
+            f"no --model given and no cached untrained model at {path}; making one needs the export"
+            f" extra: pip install 'omniunet-edge[export]' ({exc})"
+        ) from None
+    log.warning("no --model: exporting the UNTRAINED published architecture to %s (once; ~1 min)", path)
+    return export_onnx(None, path, height=height, width=width, untrained=True)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="omniunet-segment",
+        description="Segment terrain from RGB, depth and thermal frames with an exported OmniUnet."
+        " Without frames, runs on a built-in synthetic sample scene.",
+    )
+    p.add_argument("--model", type=Path, help="exported .onnx (default: a cached untrained export)")
+    p.add_argument("--rgb", type=Path, help="RGB image (PNG/JPG/NPY)")
+    p.add_argument("--depth", type=Path, help="depth: CSV/NPY metres, or 16-bit PNG (x --depth-scale)")
+    p.add_argument("--thermal", type=Path, help="thermal: CSV/NPY Celsius")
+    p.add_argument("--registered", action="store_true", help="frames are already registered and cropped (BASEPROD layout)")
+    p.add_argument("--device", default="auto", choices=("auto", "tensorrt", "cuda", "cpu"))
+    p.add_argument("--calibration", type=Path, help="calibration JSON (default: the MaRTA rig)")
+    p.add_argument("--depth-scale", type=float, default=0.001, help="metres per unit of uint16 depth (default %(default)s)")
+    p.add_argument("-o", "--output", type=Path, default=Path("terrain.png"), help="output image (default %(default)s)")
+    p.add_argument("--overlay", action="store_true", help="write the map blended over the RGB frame")
+    p.add_argument("--json", action="store_true", help="print the result summary as JSON")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("%(levelname)s: %(message)s"))
+    for name in ("omniunet_edge", "omniunet_export"):
+        logging.getLogger(name).addHandler(handler)
+        logging.getLogger(name).setLevel(logging.INFO)
+    from .calibration import Calibration
+    from .segmenter import Segmenter
+
+    try:
+        calibration = Calibration.load(args.calibration) if args.calibration else None
+        model = args.model or ensure_untrained_model()
+        seg = Segmenter(model, device=args.device, calibration=calibration, depth_scale=args.depth_scale)
+        source = "files"
+        if args.rgb is None and args.depth is None and args.thermal is None:
+            from .sample import SYNTHETIC_NOTE, synthetic_scene
+
+            if seg.calibration is None:
+                raise ModelError("the synthetic sample needs a calibration matching the model (--calibration)")
+            frames = synthetic_scene(seg.calibration)
+            rgb, depth, thermal, source = frames.rgb, frames.depth, frames.thermal, SYNTHETIC_NOTE
+            log.info("no frames given: using the %s", SYNTHETIC_NOTE)
+        else:
+            if args.rgb is None:
+                raise InputError("--rgb is required when frames are given")
+            rgb = read_frame(args.rgb, "rgb")
+            depth = read_frame(args.depth, "depth") if args.depth else None
+            thermal = read_frame(args.thermal, "thermal") if args.thermal else None
+        run = seg.segment_registered if args.registered else seg.segment
+        result = run(rgb, depth, thermal)
+        if args.overlay:
+            base = rgb if args.registered or seg.calibration is None else rgb[:, seg.calibration.crop[0]:seg.calibration.crop[1]]
+            image = result.overlay(np.ascontiguousarray(base))
+            if not cv2.imwrite(str(args.output), image[..., ::-1]):
+                raise InputError(f"cannot write {args.output}")
+        else:
+            result.save(args.output)
+    except OmniUnetError as exc:
+        print(f"omniunet-segment: {exc}", file=sys.stderr)
+        return 1
+    summary = {
+        "output": str(args.output),
+        "source": source,
+        "model": str(model),
+        "untrained": seg.info.untrained,
+        "providers": seg.providers,
+        "modalities": list(result.modalities),
+        "flags": result.flags,
+        "timings_ms": {k: round(v, 2) for k, v in result.timings.items()},
+        "class_fractions": {
+            c.name: round(float(np.mean(result.labels == c.index)), 4) for c in result.classes
+        },
+    }
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        print(f"wrote {args.output} ({source}; modalities {', '.join(result.modalities)})")
+        if result.flags:
+            print("flags: " + ", ".join(f"{k}={v}" for k, v in result.flags.items()))
+        print("timings ms: " + ", ".join(f"{k} {v:.1f}" for k, v in result.timings.items()))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,167 @@
+"""ONNX Runtime execution providers: choice and option dicts.
+
+Pure code except :func:`tensorrt_version` and :func:`available_providers`, the two seams to
+the hardware: everything else is unit-tested on a CPU-only build. Option names are those of
+ONNX Runtime's TensorRT and CUDA execution providers.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from .errors import ProviderError
+
+TENSORRT = "TensorrtExecutionProvider"
+CUDA = "CUDAExecutionProvider"
+CPU = "CPUExecutionProvider"
+DEVICES = {"tensorrt": TENSORRT, "cuda": CUDA, "cpu": CPU}
+AUTO_ORDER = (TENSORRT, CUDA, CPU)
+
+
+def available_providers() -> list[str]:
+    import onnxruntime as ort
+
+    return list(ort.get_available_providers())
+
+
+def tensorrt_version() -> str | None:
+    """The TensorRT library version, or None where TensorRT is absent."""
+    try:
+        import tensorrt  # type: ignore[import-not-found]
+
+        return str(tensorrt.__version__)
+    except ImportError:
+        pass
+    import ctypes
+
+    for name in ("libnvinfer.so.10", "libnvinfer.so.8", "libnvinfer.so"):
+        try:
+            lib = ctypes.CDLL(name)
+        except OSError:
+            continue
+        v = int(lib.getInferLibVersion())
+        # 10.x encodes major*10000 + minor*100 + patch; 8.x encodes major*1000 + minor*100 + patch.
+        major = v // 10000 if v >= 10000 else v // 1000
+        rest = v % 10000 if v >= 10000 else v % 1000
+        return f"{major}.{rest // 100}.{rest % 100}"
+    return None
+
+
+def physical_cores() -> int:
+    """Physical cores this process may run on (hyper-threads counted once)."""
+    try:
+        cpus = os.sched_getaffinity(0)
+    except AttributeError:  # not Linux
+        return max(1, (os.cpu_count() or 2) // 2)
+    cores = set()
+    for cpu in cpus:
+        sib = Path(f"/sys/devices/system/cpu/cpu{cpu}/topology/thread_siblings_list")
+        try:
+            cores.add(sib.read_text().strip())
+        except OSError:
+            cores.add(str(cpu))
+    return max(1, len(cores))
+
+
+def resolve_providers(device: str, available: Sequence[str]) -> list[str]:
+    """The provider list for ``device`` ("auto", "tensorrt", "cuda", "cpu").
+
+    Auto takes TensorRT, then CUDA, then CPU among ``available``. An explicit device that is
+    not available raises; it never falls back silently. GPU providers are followed by the
+    ones below them, so nodes a provider cannot take still run.
+
+    Raises:
+        ProviderError: unknown device, or the requested provider is missing.
+    """
+    if device == "auto":
+        chosen = [p for p in AUTO_ORDER if p in available]
+        return chosen or [CPU]
+    if device not in DEVICES:
+        raise ProviderError(f"device must be one of auto, {', '.join(DEVICES)}; got {device!r}")
+    wanted = DEVICES[device]
+    if wanted not in available:
+        raise ProviderError(
+            f"device {device!r} needs {wanted}, which this onnxruntime build does not have;"
+            f" available: {', '.join(available) or 'none'}"
+        )
+    below = AUTO_ORDER[AUTO_ORDER.index(wanted):]
+    return [p for p in below if p in available or p == CPU]
+
+
+def default_cache_dir() -> Path:
+    """Per-user cache: $OMNIUNET_CACHE, else $XDG_CACHE_HOME/omniunet-edge, else ~/.cache/omniunet-edge."""
+    if os.environ.get("OMNIUNET_CACHE"):
+        return Path(os.environ["OMNIUNET_CACHE"])
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "omniunet-edge"
+
+
+def engine_cache_key(model_sha256: str, trt_version: str | None, options: Sequence[str] = ()) -> str:
+    """Directory name of a TensorRT engine cache: a changed model, TensorRT version or
+    precision option gets a new one, so a stale engine is never reused."""
+    text = "|".join([model_sha256, trt_version or "unknown-trt", *options])
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+@dataclass(frozen=True)
+class TensorRTConfig:
+    fp16: bool = True
+    engine_cache: bool = True
+    timing_cache: bool = True
+    layer_norm_fp32_fallback: bool = True
+    workspace_bytes: int = 2 << 30
+    builder_optimization_level: int = 3
+    device_id: int = 0
+    cache_dir: Path | None = None
+
+
+def tensorrt_options(cfg: TensorRTConfig, model_sha256: str, trt_version: str | None) -> dict[str, str]:
+    """ONNX Runtime TensorRT provider options for one model."""
+    if not 0 <= cfg.builder_optimization_level <= 5:
+        raise ProviderError(f"builder optimisation level must be 0..5, got {cfg.builder_optimization_level}")
+    if cfg.workspace_bytes <= 0:
+        raise ProviderError(f"workspace size must be positive, got {cfg.workspace_bytes}")
+    opts = {
+        "device_id": str(cfg.device_id),
+        "trt_fp16_enable": _flag(cfg.fp16),
+        "trt_layer_norm_fp32_fallback": _flag(cfg.layer_norm_fp32_fallback),
+        "trt_max_workspace_size": str(cfg.workspace_bytes),
+        "trt_builder_optimization_level": str(cfg.builder_optimization_level),
+        "trt_engine_cache_enable": _flag(cfg.engine_cache),
+        "trt_timing_cache_enable": _flag(cfg.timing_cache),
+    }
+    root = cfg.cache_dir or default_cache_dir() / "tensorrt"
+    if cfg.engine_cache:
+        key = engine_cache_key(model_sha256, trt_version, (f"fp16={cfg.fp16}", f"ln32={cfg.layer_norm_fp32_fallback}"))
+        opts["trt_engine_cache_path"] = str(root / key)
+    if cfg.timing_cache:
+        # Timing caches are per TensorRT version and GPU, not per model.
+        opts["trt_timing_cache_path"] = str(root / f"timing-{trt_version or 'unknown-trt'}")
+    return opts
+
+
+@dataclass(frozen=True)
+class CUDAConfig:
+    device_id: int = 0
+    memory_limit_bytes: int | None = None
+    cudnn_conv_algo_search: str = "EXHAUSTIVE"
+
+
+def cuda_options(cfg: CUDAConfig) -> dict[str, str]:
+    """ONNX Runtime CUDA provider options."""
+    if cfg.cudnn_conv_algo_search not in ("EXHAUSTIVE", "HEURISTIC", "DEFAULT"):
+        raise ProviderError(f"cudnn_conv_algo_search must be EXHAUSTIVE, HEURISTIC or DEFAULT, got {cfg.cudnn_conv_algo_search!r}")
+    opts = {"device_id": str(cfg.device_id), "cudnn_conv_algo_search": cfg.cudnn_conv_algo_search}
+    if cfg.memory_limit_bytes is not None:
+        if cfg.memory_limit_bytes <= 0:
+            raise ProviderError(f"memory limit must be positive, got {cfg.memory_limit_bytes}")
+        opts["gpu_mem_limit"] = str(cfg.memory_limit_bytes)
+    return opts
+
+
+def _flag(v: bool) -> str:
+    return "1" if v else "0"

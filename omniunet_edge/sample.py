@@ -1,0 +1,85 @@
+"""A small SYNTHETIC RGB-D-T scene, generated in code, for trying the pipeline without data.
+
+Not real sensor data. A ground plane seen from a rover mast: compact soil with a patch of
+loose sand that is warmer (lower thermal inertia, afternoon sun), a few rocks that stand out
+of the plane and are cooler, and a bush that is green and cool. The frames come out raw, as
+the cameras would give them: RGB and depth on the 1280x720 RealSense grid, thermal on the
+640x480 Optris grid (made by projecting the scene through the calibration).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from .calibration import MARTA, Calibration
+from .registration import Registrar
+
+SYNTHETIC_NOTE = "synthetic sample scene (generated in code, not sensor data)"
+
+
+@dataclass(frozen=True)
+class SampleFrames:
+    rgb: NDArray[np.uint8]  # (H_d, W_d, 3) RGB
+    depth: NDArray[np.float32]  # (H_d, W_d) metres, 0 = no depth
+    thermal: NDArray[np.float32]  # (H_t, W_t) Celsius
+    note: str = SYNTHETIC_NOTE
+
+
+def synthetic_scene(calibration: Calibration = MARTA, seed: int = 0) -> SampleFrames:
+    """Raw RGB, depth and thermal frames of the synthetic scene for ``calibration``."""
+    rng = np.random.default_rng(seed)
+    d = calibration.depth
+    h, w = d.height, d.width
+    rows = np.arange(h, dtype=np.float64)[:, None]
+    cols = np.arange(w, dtype=np.float64)[None, :]
+    # Ground plane: a camera 1.2 m high, pitched down 25 degrees.
+    cam_h, pitch = 1.2, np.deg2rad(25.0)
+    ray_y = (rows - d.cy) / d.fy
+    down = np.sin(pitch) + np.cos(pitch) * ray_y  # downward component of the ray per unit z
+    depth = np.where(down > 0.02, cam_h / np.maximum(down, 1e-6) * np.cos(pitch) * 1.0, 0.0) * np.ones_like(cols)
+    depth = np.clip(depth, 0.0, 12.0)
+    sky = depth <= 0.0
+    yy, xx = rows / h, cols / w
+
+    rgb = np.empty((h, w, 3), dtype=np.float64)
+    temp = np.full((h, w), 18.0)  # compact soil, Celsius
+    rgb[:] = (150, 120, 85)
+    sand = ((xx - 0.62) / 0.22) ** 2 + ((yy - 0.78) / 0.12) ** 2 < 1.0
+    rgb[sand] = (205, 170, 110)
+    temp[sand] = 31.0  # loose sand heats faster than compact soil
+    for cx, cy, rx, ry in ((0.3, 0.7, 0.06, 0.08), (0.45, 0.6, 0.035, 0.04), (0.8, 0.58, 0.03, 0.035)):
+        rock = ((xx - cx) / rx) ** 2 + ((yy - cy) / ry) ** 2 < 1.0
+        rgb[rock] = (110, 108, 104)
+        depth = np.where(rock, depth * 0.93, depth)  # rocks stand out of the plane
+        temp[rock] = 12.0
+    bush = ((xx - 0.4) / 0.05) ** 2 + ((yy - 0.55) / 0.09) ** 2 < 1.0
+    rgb[bush] = (70, 120, 40)
+    depth = np.where(bush, depth * 0.9, depth)
+    temp[bush] = 9.0
+    rgb[sky] = (170, 190, 215)
+    temp[sky] = 0.0
+    rgb += rng.normal(0, 6, rgb.shape)
+    temp += rng.normal(0, 0.3, temp.shape)
+    depth = np.where(sky, 0.0, depth + rng.normal(0, 0.005, depth.shape))
+
+    # Thermal frame: splat the scene's temperature into the thermal camera, fill the holes.
+    th = calibration.thermal
+    thermal = np.zeros((th.height, th.width), dtype=np.float32)
+    hit = np.zeros((th.height, th.width), dtype=np.uint8)
+    full = Calibration(calibration.depth, calibration.thermal, calibration.rotation, calibration.translation, (0, w))
+    u, v, valid = Registrar(full).project(depth)
+    iu, iv = u[valid].astype(np.intp), v[valid].astype(np.intp)
+    thermal[iv, iu] = temp[valid]
+    hit[iv, iu] = 1
+    filled = cv2.dilate(thermal, np.ones((5, 5), np.uint8))
+    thermal = np.where(hit > 0, thermal, filled)
+    thermal = np.where(thermal == 0, np.float32(5.0), thermal)  # sky background
+    return SampleFrames(
+        rgb=np.clip(rgb, 0, 255).astype(np.uint8),
+        depth=depth.astype(np.float32),
+        thermal=thermal.astype(np.float32),
+    )
