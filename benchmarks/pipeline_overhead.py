@@ -52,17 +52,22 @@ def main() -> None:
     scene = synthetic_scene(MARTA)
 
     reg = Registrar(MARTA)
-    reg_ms = []
-    for _ in range(20):
+    # Interleaved: one 24-row band of the per-pixel loop (scaled to a frame), then one
+    # vectorised frame, so load on the machine hits both sides alike.
+    band = 24
+    reg_ms, loop_ms = [], []
+    for i in range(15):
         t0 = time.perf_counter()
         reg.register(scene.thermal, scene.depth.astype(np.float64))
         reg_ms.append((time.perf_counter() - t0) * 1e3)
-    band = 40
-    t0 = time.perf_counter()
-    per_pixel_loop(MARTA, scene.thermal, scene.depth, band)
-    loop_ms = (time.perf_counter() - t0) * 1e3 * MARTA.depth.height / band
-    print(f"registration 1280x720 -> 720x900 (incl. depth to float64): median {statistics.median(reg_ms):.1f} ms,"
-          f" per-pixel loop {loop_ms:.0f} ms (scaled from {band} rows): {loop_ms / statistics.median(reg_ms):.0f}x")
+        if i % 3 == 0:
+            t0 = time.perf_counter()
+            per_pixel_loop(MARTA, scene.thermal, scene.depth, band)
+            loop_ms.append((time.perf_counter() - t0) * 1e3 * MARTA.depth.height / band)
+    r_med, l_med = statistics.median(reg_ms), statistics.median(loop_ms)
+    print(f"registration 1280x720 -> 720x900 (incl. depth to float64): median {r_med:.1f} ms over {len(reg_ms)} frames;"
+          f" per-pixel loop {l_med:.0f} ms/frame (median of {len(loop_ms)} {band}-row bands, crop columns only):"
+          f" {l_med / r_med:.0f}x")
 
     seg = Segmenter(model, device="cpu")
     sess = seg._session  # the same session, run bare

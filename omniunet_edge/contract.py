@@ -20,6 +20,7 @@ name           dtype   shape                  meaning
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 from collections.abc import Mapping, Sequence
@@ -148,6 +149,15 @@ def io_signature(height: int, width: int, n_classes: int) -> dict[str, tuple[str
         OUTPUT_LABELS: ("uint8", (1, height, width)),
         OUTPUT_CONFIDENCE: ("float32", (1, height, width)),
     }
+
+
+def sha256_file(path: str | Path) -> str:
+    """Hex sha256 of a file: the ``checkpoint_sha256`` metadata, and the key of engine caches."""
+    digest = hashlib.sha256()
+    with Path(path).open("rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
 
 
 def parse_class_file(path: str | Path) -> tuple[TerrainClass, ...]:

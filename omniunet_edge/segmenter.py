@@ -7,7 +7,6 @@ raises :class:`~omniunet_edge.errors.InputError`, never anything that takes the 
 
 from __future__ import annotations
 
-import hashlib
 import logging
 import threading
 import time
@@ -22,11 +21,10 @@ from numpy.typing import NDArray
 
 from . import contract
 from .calibration import MARTA, Calibration
-from .contract import ModelInfo, TerrainClass
+from .contract import ModelInfo, TerrainClass, sha256_file
 from .errors import InputError, ModelError, OmniUnetError
 from .normalise import Normalised, normalise
 from .providers import (
-    CPU,
     CUDA,
     TENSORRT,
     CUDAConfig,
@@ -217,7 +215,7 @@ class Segmenter:
         args = []
         for p in self.providers_requested:
             if p == TENSORRT:
-                args.append((p, tensorrt_options(trt, _sha256(self.model_path), tensorrt_version())))
+                args.append((p, tensorrt_options(trt, sha256_file(self.model_path), tensorrt_version())))
             elif p == CUDA:
                 args.append((p, cuda_options(cuda)))
             else:
@@ -291,15 +289,9 @@ class Segmenter:
                 f"no calibration for a {self.size[0]}x{self.size[1]} model: pass calibration= or use segment_registered"
             )
         cal = self._registrar.calibration
-        dsize = (cal.depth.height, cal.depth.width)
-        depth, thermal, flags = _drop_invalid(depth, thermal, invalid)
-        _check_rgb(rgb, dsize)
-        depth_m = None
-        if depth is not None:
-            _check_frame("depth", depth, dsize)
-            depth_m = depth_to_metres(depth, self.depth_scale)
-        if thermal is not None:
-            _check_frame("thermal", thermal, (cal.thermal.height, cal.thermal.width), floats_only=True)
+        depth_m, thermal, flags = self._checked(
+            rgb, depth, thermal, invalid, (cal.depth.height, cal.depth.width), (cal.thermal.height, cal.thermal.width)
+        )
         registered = None
         if thermal is not None:
             if depth_m is None:
@@ -324,14 +316,7 @@ class Segmenter:
         layout): (H, W, 3) uint8 RGB, (H, W) depth (float metres or uint16), (H, W) float
         thermal in Celsius; None for a missing sensor."""
         t0 = time.perf_counter()
-        depth, thermal, flags = _drop_invalid(depth, thermal, invalid)
-        _check_rgb(rgb, self.size)
-        depth_m = None
-        if depth is not None:
-            _check_frame("depth", depth, self.size)
-            depth_m = depth_to_metres(depth, self.depth_scale)
-        if thermal is not None:
-            _check_frame("thermal", thermal, self.size, floats_only=True)
+        depth_m, thermal, flags = self._checked(rgb, depth, thermal, invalid, self.size, self.size)
         return self._run(rgb, depth_m, thermal, flags, t0, time.perf_counter())
 
     def segment_tensor(self, image: NDArray[np.float32], modalities: NDArray | None = None) -> Segmentation:
@@ -351,6 +336,19 @@ class Segmenter:
             raise InputError(f"modalities must be 3 finite weights with RGB > 0, got {modalities!r}")
         norm = Normalised(np.ascontiguousarray(image), modalities, {})
         return self._finish(norm, t0, t0, time.perf_counter())
+
+    def _checked(self, rgb, depth, thermal, invalid, dsize, tsize):
+        """Check the frames against the expected sizes (RGB/depth ``dsize``, thermal
+        ``tsize``); drop the ones flagged invalid; depth to float64 metres."""
+        depth, thermal, flags = _drop_invalid(depth, thermal, invalid)
+        _check_rgb(rgb, dsize)
+        depth_m = None
+        if depth is not None:
+            _check_frame("depth", depth, dsize)
+            depth_m = depth_to_metres(depth, self.depth_scale)
+        if thermal is not None:
+            _check_frame("thermal", thermal, tsize, floats_only=True)
+        return depth_m, thermal, flags
 
     def _run(self, rgb, depth_m, thermal, flags, t0, t_reg) -> Segmentation:
         norm = normalise(rgb, depth_m, thermal, model_modalities=self.info.modalities,
@@ -445,12 +443,4 @@ def _drop_invalid(depth, thermal, invalid: Collection[str]):
     return depth, thermal, flags
 
 
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with path.open("rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
-
-
-__all__ = ["Segmenter", "Segmentation", "STAGES", "CPU"]
+__all__ = ["STAGES", "Segmentation", "Segmenter"]

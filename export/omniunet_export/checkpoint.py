@@ -8,7 +8,6 @@ tensors, and a strict load whose failure names every missing, unexpected and mis
 
 from __future__ import annotations
 
-import hashlib
 import pickle
 import re
 import zipfile
@@ -18,7 +17,7 @@ from pathlib import Path
 
 import torch
 
-from omniunet_edge.contract import MODALITIES
+from omniunet_edge.contract import MODALITIES, sha256_file
 from omniunet_edge.errors import CheckpointError
 
 from .model import OmniUnet, OmniUnetConfig
@@ -167,11 +166,3 @@ def load_checkpoint(source: str | Path | Mapping[str, object], *, extra_modality
     floats = {k: v.float() if v.is_floating_point() else v for k, v in sd.items()}
     model.load_state_dict(floats, strict=True)
     return LoadedCheckpoint(model.eval(), sha)
-
-
-def sha256_file(path: Path) -> str:
-    digest = hashlib.sha256()
-    with path.open("rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()

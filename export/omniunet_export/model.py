@@ -27,7 +27,6 @@ size has constant pads and reshapes and no ``Shape`` node.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
 

@@ -114,8 +114,6 @@ def test_failed_verification_leaves_no_file(tmp_path, small_state_dict, monkeypa
 
 
 def test_class_file_sets_classes(tmp_path, small_state_dict):
-    from omniunet_export.checkpoint import load_checkpoint  # noqa: F401  (same loader as the CLI)
-
     lines = ["# index name r g b cost"] + [f"{i} c{i} {i} {2 * i} {3 * i} {i + 1}" for i in range(8)]
     (tmp_path / "classes.txt").write_text("\n".join(lines) + "\n")
     path = export_onnx(small_state_dict, tmp_path / "m.onnx", height=64, width=64, classes=tmp_path / "classes.txt", verify=False)
