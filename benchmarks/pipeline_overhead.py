@@ -27,11 +27,13 @@ from omniunet_edge.segmenter import Segmenter
 
 
 def per_pixel_loop(cal, thermal, depth, rows):
+    """The published registration: every pixel of the first ``rows`` rows of the full depth
+    frame (the crop comes afterwards)."""
     d_, t_ = cal.depth, cal.thermal
     tx, ty, tz = cal.translation
-    out = np.zeros((rows, cal.crop[1] - cal.crop[0]), dtype=thermal.dtype)
+    out = np.zeros((rows, d_.width), dtype=thermal.dtype)
     for r in range(rows):
-        for c in range(cal.crop[0], cal.crop[1]):
+        for c in range(d_.width):
             d = float(depth[r, c])
             x = (c - d_.cx) * d / d_.fx + tx
             y = (r - d_.cy) * d / d_.fy + ty
@@ -39,8 +41,8 @@ def per_pixel_loop(cal, thermal, depth, rows):
             u = x * t_.fx / z + t_.cx
             v = y * t_.fy / z + t_.cy
             if 1 <= u <= t_.width and 1 <= v <= t_.height:
-                out[r, c - cal.crop[0]] = thermal[math.floor(v), math.floor(u)]
-    return out
+                out[r, c] = thermal[math.floor(v), math.floor(u)]
+    return out[:, cal.crop[0]:cal.crop[1]]
 
 
 def main() -> None:
@@ -66,7 +68,7 @@ def main() -> None:
             loop_ms.append((time.perf_counter() - t0) * 1e3 * MARTA.depth.height / band)
     r_med, l_med = statistics.median(reg_ms), statistics.median(loop_ms)
     print(f"registration 1280x720 -> 720x900 (incl. depth to float64): median {r_med:.1f} ms over {len(reg_ms)} frames;"
-          f" per-pixel loop {l_med:.0f} ms/frame (median of {len(loop_ms)} {band}-row bands, crop columns only):"
+          f" per-pixel loop {l_med:.0f} ms/frame (median of {len(loop_ms)} {band}-row bands of the full frame, as published):"
           f" {l_med / r_med:.0f}x")
 
     seg = Segmenter(model, device="cpu")

@@ -37,6 +37,10 @@ Sampling = Literal["floor", "bilinear"]
 #: RealSense z16 depth unit.
 REALSENSE_DEPTH_SCALE = 0.001
 _WORKERS = min(4, os.cpu_count() or 1)
+#: Rows per block: small enough for the temporaries to stay in cache, large enough that numpy's
+#: per-call overhead (about 20 calls a block) stays small; measured on 2 cores: 8 rows 15 ms,
+#: 60 rows 4.3 ms, 360 rows 7 ms per frame.
+_SUB_ROWS = 60
 
 
 @lru_cache(maxsize=1)
@@ -68,9 +72,10 @@ class Registrar:
         self._dr = np.arange(d.height, dtype=np.float64)[:, None] - d.cy  # (H, 1): r - cy_d
         self._rot = np.asarray(cal.rotation, dtype=np.float64) if cal.has_rotation else None
         self._shape = (d.height, c1 - c0)
-        # About three row blocks per worker: fewer leave a core idle at the end, more cost
-        # dispatch (measured on 2 cores: 720 rows -> 120-row blocks, 3.1 ms vs 7.7 ms unblocked).
-        self._block_rows = max(16, -(-d.height // (3 * _WORKERS)))
+        # One contiguous run of rows per worker, walked in small blocks whose temporaries
+        # stay in cache.
+        step = -(-d.height // _WORKERS)
+        self._chunks = [range(r, min(r + step, d.height)) for r in range(0, d.height, step)]
 
     def project(self, depth_m: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_]]:
         """Thermal pixel coordinates (u, v) of every kept depth pixel, and whether it is in view.
@@ -79,10 +84,14 @@ class Registrar:
             depth_m: (H_d, W_d) float64 depth in metres, the full depth frame.
         """
         cal = self.calibration
-        return self._project(depth_m[:, cal.crop[0]:cal.crop[1]], self._dr)
+        th = cal.thermal
+        u, v, zt = self._project(depth_m[:, cal.crop[0]:cal.crop[1]], self._dr)
+        with np.errstate(invalid="ignore"):
+            valid = (u >= 1) & (u < th.width) & (v >= 1) & (v < th.height) & (zt > 0)
+        return u, v, valid
 
     def _project(self, d: NDArray[np.float64], dr: NDArray[np.float64]):
-        """(u, v, in view) for a block of kept depth rows ``d`` whose ``r - cy_d`` is ``dr``."""
+        """(u, v, z') for a block of kept depth rows ``d`` whose ``r - cy_d`` is ``dr``."""
         cal = self.calibration
         th = cal.thermal
         tx, ty, tz = cal.translation
@@ -100,14 +109,13 @@ class Registrar:
             yt = r[1, 0] * x + r[1, 1] * y + r[1, 2] * d + ty
             zt = r[2, 0] * x + r[2, 1] * y + r[2, 2] * d + tz
         with np.errstate(divide="ignore", invalid="ignore"):
-            u = xt * th.fx
-            u /= zt
-            u += th.cx
-            v = yt * th.fy
-            v /= zt
-            v += th.cy
-            valid = (u >= 1) & (u < th.width) & (v >= 1) & (v < th.height) & (zt > 0)
-        return u, v, valid
+            xt *= th.fx
+            xt /= zt
+            xt += th.cx
+            yt *= th.fy
+            yt /= zt
+            yt += th.cy
+        return xt, yt, zt
 
     def register(self, thermal: NDArray, depth_m: NDArray[np.float64]) -> NDArray:
         """(H_t, W_t) thermal + (H_d, W_d) metres -> (H_d, crop width) thermal on the depth grid.
@@ -128,16 +136,26 @@ class Registrar:
         def block(r0: int, r1: int) -> None:
             # Row blocks keep the temporaries in cache; numpy releases the GIL, so blocks
             # run in parallel on the pool.
-            u, v, valid = self._project(depth_m[r0:r1, c0:c1], self._dr[r0:r1])
+            u, v, zt = self._project(depth_m[r0:r1, c0:c1], self._dr[r0:r1])
             with np.errstate(invalid="ignore"):
-                idx = v.astype(np.intp)  # truncation == floor for the in-view u, v >= 1
-                idx *= th.width
-                idx += u.astype(np.intp)
-            np.copyto(idx, sentinel, where=~valid)
-            np.take(flat, idx, out=out[r0:r1])
+                iu = u.astype(np.intp)  # NaN/inf/huge become out-of-range integers
+                iv = v.astype(np.intp)
+            # 1 <= u < W_t  <=>  0 <= trunc(u) - 1 < W_t - 1, one unsigned compare.
+            iu -= 1
+            iv -= 1
+            valid = iu.view(np.uintp) < th.width - 1
+            valid &= iv.view(np.uintp) < th.height - 1
+            valid &= zt > 0
+            iv *= th.width
+            iv += iu
+            iv += th.width + 1
+            np.take(flat, np.where(valid, iv, sentinel), out=out[r0:r1])
 
-        n, step = self._shape[0], self._block_rows
-        list(_pool().map(lambda r0: block(r0, min(r0 + step, n)), range(0, n, step)))
+        def chunk(rows: range) -> None:
+            for r0 in range(rows.start, rows.stop, _SUB_ROWS):
+                block(r0, min(r0 + _SUB_ROWS, rows.stop))
+
+        list(_pool().map(chunk, self._chunks))
         return out
 
     def _bilinear(self, thermal: NDArray, u: NDArray, v: NDArray, valid: NDArray) -> NDArray[np.float64]:
