@@ -72,7 +72,7 @@ def main() -> None:
           f" {l_med / r_med:.0f}x")
 
     seg = Segmenter(model, device="cpu")
-    sess = seg._session  # the same session, run bare
+    sess = seg.session  # the same session, run bare
     d = reg.crop(scene.depth)
     norm = normalise(np.ascontiguousarray(reg.crop(scene.rgb)), d, reg.register(scene.thermal, scene.depth.astype(np.float64)))
     feeds = {contract.INPUT_IMAGE: norm.image, contract.INPUT_MODALITIES: norm.modalities}

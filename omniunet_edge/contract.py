@@ -65,6 +65,9 @@ KEY_UNTRAINED = "omniunet.untrained"
 KEY_CHECKPOINT_SHA256 = "omniunet.checkpoint_sha256"
 KEY_EXPORTER = "omniunet.exporter"
 KEY_OPSET = "omniunet.opset"
+KEY_PRECISION = "omniunet.precision"
+KEY_ARCHITECTURE = "omniunet.architecture"
+PRECISIONS = ("fp32", "fp16", "int8")
 REQUIRED_KEYS = (
     KEY_CONTRACT,
     KEY_CLASSES,
@@ -221,6 +224,10 @@ class ModelInfo:
     checkpoint_sha256: str | None = None
     exporter: str | None = None
     opset: int | None = None
+    #: Numeric precision of the graph's weights and arithmetic.
+    precision: str = "fp32"
+    #: Network hyper-parameters (embed_dim, depths, num_heads, window_size, mlp_ratio).
+    architecture: Mapping[str, object] | None = None
 
     @property
     def n_classes(self) -> int:
@@ -236,7 +243,10 @@ class ModelInfo:
             KEY_NORMALISATION: self.normalisation.to_json(),
             KEY_REGISTRATION_CROP: json.dumps({"columns": list(self.crop)}),
             KEY_UNTRAINED: "true" if self.untrained else "false",
+            KEY_PRECISION: self.precision,
         }
+        if self.architecture is not None:
+            meta[KEY_ARCHITECTURE] = json.dumps(dict(self.architecture))
         if self.checkpoint_sha256 is not None:
             meta[KEY_CHECKPOINT_SHA256] = self.checkpoint_sha256
         if self.exporter is not None:
@@ -283,6 +293,8 @@ class ModelInfo:
                 checkpoint_sha256=meta.get(KEY_CHECKPOINT_SHA256),
                 exporter=meta.get(KEY_EXPORTER),
                 opset=int(meta[KEY_OPSET]) if KEY_OPSET in meta else None,
+                precision=meta.get(KEY_PRECISION, "fp32"),
+                architecture=json.loads(meta[KEY_ARCHITECTURE]) if KEY_ARCHITECTURE in meta else None,
             )
         except (ValueError, KeyError, TypeError, IndexError) as exc:
             raise ModelError(f"malformed OmniUnet metadata: {type(exc).__name__}: {exc}") from None
@@ -291,4 +303,6 @@ class ModelInfo:
             raise ModelError(f"metadata modalities must include 'rgb' and be among {MODALITIES}, got {modalities}")
         if info.n_classes < 1:
             raise ModelError("metadata lists no classes")
+        if info.precision not in PRECISIONS:
+            raise ModelError(f"metadata precision must be one of {PRECISIONS}, got {info.precision!r}")
         return info

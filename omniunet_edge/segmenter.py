@@ -233,6 +233,11 @@ class Segmenter:
             raise ModelError(f"model signature {found} does not match contract version {self.info.contract_version}: {want}")
 
     @property
+    def session(self):
+        """The underlying ``onnxruntime.InferenceSession`` (for benchmarks and tools)."""
+        return self._session
+
+    @property
     def providers(self) -> list[str]:
         """Providers registered in the session, in priority order."""
         return list(self._session.get_providers())

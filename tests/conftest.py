@@ -107,3 +107,12 @@ def small_onnx(tmp_path_factory, small_state_dict) -> Path:
 
     h, w = SMALL_SIZE
     return export_onnx(small_state_dict, tmp_path_factory.mktemp("small") / "small.onnx", height=h, width=w)
+
+
+@pytest.fixture(scope="session")
+def tiny_720_onnx(tmp_path_factory, small_config) -> Path:
+    """The reduced architecture, untrained, at the MaRTA size 720x900 (for the harness)."""
+    from omniunet_export.exporter import export_onnx
+
+    out = tmp_path_factory.mktemp("tiny720") / "tiny720.onnx"
+    return export_onnx(None, out, untrained=True, untrained_config=small_config, verify=False)

@@ -73,6 +73,31 @@ class VerifyReport:
         return out
 
 
+def architecture_metadata(cfg: OmniUnetConfig) -> dict[str, object]:
+    """The hyper-parameters that, with the classes and modalities, rebuild the network."""
+    return {
+        "embed_dim": cfg.embed_dim,
+        "depths": list(cfg.depths),
+        "num_heads": list(cfg.num_heads),
+        "window_size": list(cfg.window_size),
+        "mlp_ratio": cfg.mlp_ratio,
+    }
+
+
+def config_from_metadata(info: ModelInfo) -> OmniUnetConfig:
+    """The :class:`OmniUnetConfig` an export was made from (published defaults where the
+    metadata predates the architecture key)."""
+    arch = dict(info.architecture or {})
+    kwargs: dict[str, object] = {"n_classes": info.n_classes, "modalities": tuple(info.modalities)}
+    for key in ("embed_dim", "mlp_ratio"):
+        if key in arch:
+            kwargs[key] = arch[key]
+    for key in ("depths", "num_heads", "window_size"):
+        if key in arch:
+            kwargs[key] = tuple(int(v) for v in arch[key])  # type: ignore[union-attr]
+    return OmniUnetConfig(**kwargs)  # type: ignore[arg-type]
+
+
 def untrained_model(cfg: OmniUnetConfig | None = None, seed: int = UNTRAINED_SEED) -> OmniUnet:
     """The published architecture with seeded random weights (PyTorch's default init)."""
     torch.manual_seed(seed)
@@ -214,6 +239,7 @@ def export_onnx(
         checkpoint_sha256=sha,
         exporter=f"omniunet-export {__version__} (torch {torch.__version__}, onnx {onnx.__version__})",
         opset=opset,
+        architecture=architecture_metadata(cfg),
     )
 
     out = Path(out_path)

@@ -59,6 +59,12 @@ def test_graph_is_static_and_self_contained(reference_onnx, size):
     onnx.checker.check_model(model, full_check=True)
 
 
+def reference_model_config():
+    from omniunet_export.model import OmniUnetConfig
+
+    return OmniUnetConfig()
+
+
 def test_metadata_round_trip(reference_onnx, reference_state_dict):
     model = onnx.load(str(reference_onnx[(128, 160)]), load_external_data=False)
     meta = {p.key: p.value for p in model.metadata_props}
@@ -72,6 +78,8 @@ def test_metadata_round_trip(reference_onnx, reference_state_dict):
     assert "omniunet-export" in info.exporter and "torch" in info.exporter
     assert info.normalisation == contract.Normalisation()
     assert info.crop == (200, 1100)
+    assert info.precision == "fp32"
+    assert exporter.config_from_metadata(info) == reference_model_config()
     assert model.producer_name == contract.PRODUCER_NAME
     assert info.to_metadata() == meta
 

@@ -1,0 +1,111 @@
+"""``omniunet-bench``: thin over :func:`bench.run_benchmark`."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from omniunet_edge.contract import DEFAULT_HEIGHT, DEFAULT_WIDTH, PRECISIONS
+from omniunet_edge.errors import OmniUnetError
+
+from .profiles import PROFILE_NAMES, BenchError, load_profile
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="omniunet-bench",
+        description="Benchmark an exported OmniUnet with the paper's protocol done right (warm-up excluded,"
+        " synchronised), against torch eager in the same run, with a roofline projection.",
+    )
+    p.add_argument("--device", required=True, choices=(*PROFILE_NAMES, "auto"), help="device profile")
+    p.add_argument("--mode", help="power mode of the profile (orin: 15W or 25W)")
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--model", type=Path, help="exported .onnx")
+    src.add_argument("--checkpoint", type=Path, help="checkpoint to export (and to load for the baseline)")
+    p.add_argument("--extra-modality", choices=("depth", "thermal"), help="for a max_channels=4 checkpoint")
+    p.add_argument("--height", type=int, default=DEFAULT_HEIGHT)
+    p.add_argument("--width", type=int, default=DEFAULT_WIDTH)
+    p.add_argument("--precision", choices=PRECISIONS, default="fp32")
+    p.add_argument("--iterations", type=int, default=20)
+    p.add_argument("--warmup", type=int, default=3)
+    p.add_argument("--baseline", choices=("torch",), help="run the exact PyTorch model eager, interleaved")
+    p.add_argument("--control", action="store_true", help="also run the baseline against itself (fairness check)")
+    p.add_argument("--pipeline", action="store_true", help="also time the whole Segmenter on raw frames")
+    p.add_argument("--settle", type=float, default=0.2, help="idle seconds between steps (default %(default)s)")
+    p.add_argument("--allow-mismatch", action="store_true", help="run a GPU profile on other hardware, labelled")
+    p.add_argument("--json", type=Path, help="write the JSON record here")
+    p.add_argument("--record", action="store_true", help="write the record under benchmarks/results/ and regenerate the table")
+    return p
+
+
+def resolve_model(args: argparse.Namespace) -> Path:
+    if args.model:
+        return args.model
+    from omniunet_edge.cli import ensure_untrained_model
+
+    if args.checkpoint is None:
+        return ensure_untrained_model(args.height, args.width)
+    from omniunet_edge.contract import sha256_file
+    from omniunet_edge.providers import default_cache_dir
+    from omniunet_export.exporter import export_onnx
+
+    out = default_cache_dir() / "models" / f"{sha256_file(args.checkpoint)[:16]}_{args.height}x{args.width}.onnx"
+    if not out.is_file():
+        export_onnx(args.checkpoint, out, height=args.height, width=args.width, extra_modality=args.extra_modality)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = build_parser().parse_args(argv)
+    from .bench import Options, format_table, run_benchmark, write_record
+    from .host import detect_host
+
+    try:
+        host = detect_host()
+        name = args.device
+        if name == "auto":
+            from .host import host_matches
+
+            name = next((n for n in ("orin", "rtx2070") if host_matches(load_profile(n), host)), "cpu")
+        profile = load_profile(name)
+        if args.iterations < 1 or args.warmup < 0:
+            raise BenchError("--iterations must be >= 1 and --warmup >= 0")
+        from .host import check_host
+
+        check_host(profile, host, args.allow_mismatch)  # refuse before any export or warm-up
+        model = resolve_model(args)
+        opts = Options(model=model, checkpoint=args.checkpoint, extra_modality=args.extra_modality,
+                       precision=args.precision, iterations=args.iterations, warmup=args.warmup,
+                       baseline=args.baseline, pipeline=args.pipeline, control=args.control,
+                       settle_s=args.settle, mode=args.mode, allow_mismatch=args.allow_mismatch)
+        bar = _progress(args.warmup + args.iterations)
+        try:
+            record = run_benchmark(profile, host, opts, argv, progress=lambda i: bar.update(1))
+        finally:
+            bar.close()
+    except (BenchError, OmniUnetError) as exc:
+        print(f"omniunet-bench: {exc}", file=sys.stderr)
+        return 1
+    print(format_table(record))
+    if args.json:
+        args.json.write_text(json.dumps(record, indent=2) + "\n")
+    if args.record:
+        from .table import update_readme
+
+        path = write_record(record)
+        update_readme()
+        print(f"recorded {path}; benchmarks/README.md table regenerated")
+    return 0
+
+
+def _progress(total: int):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc="rounds", unit="round", file=sys.stderr, leave=False)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

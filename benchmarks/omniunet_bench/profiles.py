@@ -1,0 +1,99 @@
+"""Device profiles: peak figures from NVIDIA's published specifications (data files in
+``profiles/``), and the host CPU's own peak, measured when it runs."""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from importlib import resources
+
+import numpy as np
+
+PROFILE_NAMES = ("orin", "rtx2070", "cpu")
+
+
+class BenchError(Exception):
+    """The benchmark cannot run as asked (profile, host or model mismatch)."""
+
+
+@dataclass(frozen=True)
+class Mode:
+    name: str
+    fp32_tflops: float | None
+    memory_gbs: float | None
+    fp16_tensor_tflops: float | None = None
+    int8_tops: float | None = None
+    gpu_clock_mhz: float | None = None
+
+    def peak_tflops(self, precision: str) -> float | None:
+        """Peak of the matrix units at ``precision`` (fp32 where nothing faster is known)."""
+        if precision == "fp16" and self.fp16_tensor_tflops:
+            return self.fp16_tensor_tflops
+        if precision == "int8" and self.int8_tops:
+            return self.int8_tops
+        return self.fp32_tflops
+
+
+@dataclass(frozen=True)
+class Profile:
+    name: str
+    title: str
+    kind: str
+    paper_ms: float | None
+    paper_note: str
+    modes: dict[str, Mode]
+    default_mode: str
+    match: dict[str, list[str]] = field(default_factory=dict)
+    sources: tuple[str, ...] = ()
+
+    def mode(self, name: str | None = None) -> Mode:
+        key = name or self.default_mode
+        if key not in self.modes:
+            raise BenchError(f"profile {self.name} has modes {sorted(self.modes)}, not {key!r}")
+        return self.modes[key]
+
+
+def load_profile(name: str) -> Profile:
+    """The profile data file ``profiles/<name>.json``."""
+    if name not in PROFILE_NAMES:
+        raise BenchError(f"unknown device profile {name!r}; known: {', '.join(PROFILE_NAMES)}")
+    d = json.loads(resources.files(__package__).joinpath("profiles", f"{name}.json").read_text())
+    modes = {
+        k: Mode(
+            name=k,
+            fp32_tflops=v.get("fp32_tflops"),
+            memory_gbs=v.get("memory_gbs"),
+            fp16_tensor_tflops=v.get("fp16_tensor_tflops"),
+            int8_tops=v.get("int8_tops"),
+            gpu_clock_mhz=v.get("gpu_clock_mhz"),
+        )
+        for k, v in d["modes"].items()
+    }
+    return Profile(
+        name=d["name"], title=d["title"], kind=d["kind"], paper_ms=d["paper_ms"], paper_note=d["paper_note"],
+        modes=modes, default_mode=d["default_mode"], match=d.get("match", {}), sources=tuple(d["sources"]),
+    )
+
+
+def measure_cpu_mode(size: int = 2048, copy_mb: int = 256, repeats: int = 5) -> Mode:
+    """The host's float32 matmul peak and copy bandwidth (best of ``repeats``)."""
+    a = np.random.default_rng(0).random((size, size), dtype=np.float32)
+    b = a.T.copy()
+    a @ b
+    best = min(_timed(lambda: a @ b) for _ in range(repeats))
+    src = np.ones(copy_mb * (1 << 20) // 4, dtype=np.float32)
+    dst = np.empty_like(src)
+    np.copyto(dst, src)
+    copy = min(_timed(lambda: np.copyto(dst, src)) for _ in range(repeats))
+    return Mode(
+        name="measured",
+        fp32_tflops=2 * size**3 / best / 1e12,
+        memory_gbs=2 * src.nbytes / copy / 1e9,  # read + write
+    )
+
+
+def _timed(fn) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0

@@ -1,0 +1,190 @@
+"""The two sides of a run, each in its own worker process.
+
+Separate processes keep ONNX Runtime's and PyTorch's thread pools from competing for the
+same cores inside one interpreter (measured here: torch eager after ORT in one process took
+1.84-1.93 s instead of 1.43 s). The parent drives them one step at a time (A B A B ...), and
+waits ``settle_s`` after each step so spinning worker threads of one side have gone idle
+before the other side's clock starts. ``--control`` runs the baseline against itself to show
+the protocol favours neither side (ratio about 1.0).
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import resource
+import time
+import traceback
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+
+def _peak_rss_mb() -> float:
+    """This process's peak resident set. VmHWM belongs to the process's own memory map;
+    ru_maxrss would carry the parent's peak across the spawn's execve."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0  # kB
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _pattern(height: int, width: int):
+    import numpy as np
+
+    c = np.arange(5)[:, None, None]
+    h = np.arange(height)[None, :, None]
+    w = np.arange(width)[None, None, :]
+    return (0.5 + 0.5 * np.sin(0.05 * (c + 1) * h + 0.031 * (c + 2) * w + c)).astype(np.float32)[None]
+
+
+def _serve(conn, handlers: dict[str, Any]) -> None:
+    while True:
+        cmd = conn.recv()
+        if cmd == "quit":
+            conn.send(("ok", None))
+            return
+        try:
+            conn.send(("ok", handlers[cmd]()))
+        except Exception:  # reported to the parent, which raises
+            conn.send(("error", traceback.format_exc()))
+
+
+def ours_worker(conn, model_path: str, device: str, pipeline: bool) -> None:
+    """The ONNX Runtime side: a Segmenter's session, run bare, and the whole pipeline."""
+    try:
+        import numpy as np
+
+        from omniunet_edge import contract
+        from omniunet_edge.normalise import normalise
+        from omniunet_edge.registration import Registrar
+        from omniunet_edge.sample import synthetic_scene
+        from omniunet_edge.segmenter import Segmenter
+
+        t0 = time.perf_counter()
+        seg = Segmenter(model_path, device=device)
+        session_s = time.perf_counter() - t0
+        h, w = seg.size
+        frames = None
+        if seg.calibration is not None:
+            frames = synthetic_scene(seg.calibration)
+            reg = Registrar(seg.calibration)
+            depth = frames.depth.astype(np.float64)
+            norm = normalise(np.ascontiguousarray(reg.crop(frames.rgb)), reg.crop(depth), reg.register(frames.thermal, depth))
+            feeds = {contract.INPUT_IMAGE: norm.image, contract.INPUT_MODALITIES: norm.modalities}
+        elif pipeline:
+            raise RuntimeError(f"--pipeline needs a calibration for the {h}x{w} model (the MaRTA crop is 720x900)")
+        else:
+            feeds = {contract.INPUT_IMAGE: _pattern(h, w), contract.INPUT_MODALITIES: np.ones(3, np.float32)}
+        wanted = [contract.OUTPUT_LABELS, contract.OUTPUT_CONFIDENCE]
+        session = seg.session
+        conn.send(("ok", {"session_s": session_s}))
+    except Exception:
+        conn.send(("error", traceback.format_exc()))
+        return
+
+    def run() -> float:
+        t = time.perf_counter()
+        session.run(wanted, feeds)  # outputs land in host memory: the GPU work is finished
+        return (time.perf_counter() - t) * 1e3
+
+    def run_pipeline() -> dict:
+        r = seg.segment(frames.rgb, frames.depth, frames.thermal)
+        return {"total_ms": r.timings["total"], "stages": r.timings}
+
+    def info() -> dict:
+        return {"providers": seg.providers, "node_assignment": seg.node_assignment(), "peak_rss_mb": _peak_rss_mb(),
+                "model": seg.info.to_metadata(), "size": [h, w]}
+
+    _serve(conn, {"run": run, "pipeline": run_pipeline, "info": info})
+
+
+def torch_worker(conn, model_path: str, checkpoint: str | None, extra_modality: str | None, device: str) -> None:
+    """The baseline: the exact PyTorch model of omniunet_export, eager float32."""
+    try:
+        import onnxruntime as ort
+        import torch
+
+        from omniunet_edge.contract import ModelInfo
+        from omniunet_export.checkpoint import load_checkpoint
+        from omniunet_export.exporter import config_from_metadata, untrained_model
+        from omniunet_edge.providers import physical_cores
+        from omniunet_export.reference import rule_input
+
+        meta = ort.InferenceSession(model_path, providers=["CPUExecutionProvider"]).get_modelmeta().custom_metadata_map
+        info = ModelInfo.from_metadata(meta)
+        torch.set_num_threads(physical_cores())
+        if checkpoint:
+            model = load_checkpoint(checkpoint, extra_modality=extra_modality).model
+        else:
+            model = untrained_model(config_from_metadata(info))
+        dev = torch.device(device)
+        model = model.to(dev).eval()
+        x = torch.from_numpy(rule_input(info.height, info.width)).to(dev)
+        sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
+        conn.send(("ok", {"torch": torch.__version__, "device": str(dev)}))
+    except Exception:
+        conn.send(("error", traceback.format_exc()))
+        return
+
+    def run() -> float:
+        with torch.inference_mode():
+            sync()
+            t = time.perf_counter()
+            model(x)
+            sync()  # the paper's timing lacks this; without it CUDA time is not measured
+            return (time.perf_counter() - t) * 1e3
+
+    def info_() -> dict:
+        gpu = torch.cuda.max_memory_allocated() / 2**20 if dev.type == "cuda" else None
+        return {"peak_rss_mb": _peak_rss_mb(), "gpu_peak_mb": gpu, "device": str(dev)}
+
+    _serve(conn, {"run": run, "info": info_})
+
+
+@dataclass
+class Worker:
+    """A worker process and the parent's end of its pipe."""
+
+    name: str
+    process: mp.Process
+    conn: Any
+    ready: dict
+
+    @classmethod
+    def start(cls, name: str, target, *args) -> Worker:
+        ctx = mp.get_context("spawn")
+        parent, child = ctx.Pipe()
+        proc = ctx.Process(target=target, args=(child, *args), daemon=True, name=f"omniunet-bench-{name}")
+        proc.start()
+        status, payload = parent.recv()
+        if status != "ok":
+            proc.join(5)
+            raise RuntimeError(f"{name} worker failed to start:\n{payload}")
+        return cls(name, proc, parent, payload)
+
+    def call(self, cmd: str):
+        self.conn.send(cmd)
+        status, payload = self.conn.recv()
+        if status != "ok":
+            raise RuntimeError(f"{self.name} worker failed on {cmd!r}:\n{payload}")
+        return payload
+
+    def stop(self) -> None:
+        try:
+            self.call("quit")
+        except (EOFError, OSError, RuntimeError):
+            pass
+        self.process.join(10)
+        if self.process.is_alive():
+            self.process.kill()
+
+
+def start_ours(model: Path, device: str, pipeline: bool) -> Worker:
+    return Worker.start("ours", ours_worker, str(model), device, pipeline)
+
+
+def start_torch(model: Path, checkpoint: Path | None, extra_modality: str | None, device: str, name: str = "torch") -> Worker:
+    return Worker.start(name, torch_worker, str(model), str(checkpoint) if checkpoint else None, extra_modality, device)
