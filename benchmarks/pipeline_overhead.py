@@ -20,7 +20,6 @@ import numpy as np
 from omniunet_edge import contract
 from omniunet_edge.calibration import MARTA
 from omniunet_edge.cli import ensure_untrained_model
-from omniunet_edge.normalise import normalise
 from omniunet_edge.registration import Registrar
 from omniunet_edge.sample import synthetic_scene
 from omniunet_edge.segmenter import Segmenter
@@ -73,8 +72,7 @@ def main() -> None:
 
     seg = Segmenter(model, device="cpu")
     sess = seg.session  # the same session, run bare
-    d = reg.crop(scene.depth)
-    norm = normalise(np.ascontiguousarray(reg.crop(scene.rgb)), d, reg.register(scene.thermal, scene.depth.astype(np.float64)))
+    norm = seg.prepare(scene.rgb, scene.depth, scene.thermal)
     feeds = {contract.INPUT_IMAGE: norm.image, contract.INPUT_MODALITIES: norm.modalities}
     wanted = [contract.OUTPUT_LABELS, contract.OUTPUT_CONFIDENCE]
     sess.run(wanted, feeds)

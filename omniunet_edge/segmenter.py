@@ -289,6 +289,25 @@ class Segmenter:
             ModelError: this Segmenter has no calibration for its model size.
         """
         t0 = time.perf_counter()
+        registered = self._register_raw(rgb, depth, thermal, invalid)
+        return self._run(*registered, t0, time.perf_counter())
+
+    def prepare(
+        self,
+        rgb: NDArray[np.uint8],
+        depth: NDArray | None,
+        thermal: NDArray | None,
+        *,
+        invalid: Collection[str] = (),
+    ) -> Normalised:
+        """The network input :meth:`segment` builds from these raw frames, without running
+        the network: ``image`` (1, 5, H, W), ``modalities`` (3,) and the flags. Same
+        arguments and errors as :meth:`segment`."""
+        return self._normalise(*self._register_raw(rgb, depth, thermal, invalid))
+
+    def _register_raw(self, rgb, depth, thermal, invalid):
+        """Check raw frames, register thermal, crop: (rgb, depth metres, thermal, flags) on
+        the model grid."""
         if self._registrar is None:
             raise ModelError(
                 f"no calibration for a {self.size[0]}x{self.size[1]} model: pass calibration= or use segment_registered"
@@ -306,8 +325,7 @@ class Segmenter:
                 registered = self._registrar.register(thermal, depth_m)
         rgb_c = self._registrar.crop(rgb)
         depth_c = self._registrar.crop(depth_m) if depth_m is not None else None
-        t_reg = time.perf_counter()
-        return self._run(rgb_c, depth_c, registered, flags, t0, t_reg)
+        return rgb_c, depth_c, registered, flags
 
     def segment_registered(
         self,
@@ -355,10 +373,14 @@ class Segmenter:
             _check_frame("thermal", thermal, tsize, floats_only=True)
         return depth_m, thermal, flags
 
-    def _run(self, rgb, depth_m, thermal, flags, t0, t_reg) -> Segmentation:
+    def _normalise(self, rgb, depth_m, thermal, flags) -> Normalised:
         norm = normalise(rgb, depth_m, thermal, model_modalities=self.info.modalities,
                          norm=self.info.normalisation, bgr=self.bgr)
         norm.flags = {**flags, **norm.flags}
+        return norm
+
+    def _run(self, rgb, depth_m, thermal, flags, t0, t_reg) -> Segmentation:
+        norm = self._normalise(rgb, depth_m, thermal, flags)
         return self._finish(norm, t0, t_reg, time.perf_counter())
 
     def _finish(self, norm: Normalised, t0: float, t_reg: float, t_norm: float) -> Segmentation:

@@ -6,7 +6,6 @@ from __future__ import annotations
 import datetime as dt
 import json
 import platform
-import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -195,15 +194,12 @@ def _versions() -> dict:
 
     v = {"python": platform.python_version(), "numpy": np.__version__, "onnxruntime": onnxruntime.__version__,
          "omniunet_edge": omniunet_edge.__version__, "omniunet_bench": __version__, "platform": platform.platform()}
-    if "torch" in sys.modules:
-        v["torch"] = sys.modules["torch"].__version__
-    else:
-        try:
-            from importlib.metadata import version
+    from importlib.metadata import PackageNotFoundError, version
 
-            v["torch"] = version("torch")
-        except Exception:  # not installed
-            v["torch"] = None
+    try:
+        v["torch"] = version("torch")
+    except PackageNotFoundError:
+        v["torch"] = None
     return v
 
 

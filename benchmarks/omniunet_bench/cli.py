@@ -10,6 +10,7 @@ from pathlib import Path
 from omniunet_edge.contract import DEFAULT_HEIGHT, DEFAULT_WIDTH, PRECISIONS
 from omniunet_edge.errors import OmniUnetError
 
+from .host import check_host, detect_host, host_matches
 from .profiles import PROFILE_NAMES, BenchError, load_profile
 
 
@@ -61,20 +62,15 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
     from .bench import Options, format_table, run_benchmark, write_record
-    from .host import detect_host
 
     try:
         host = detect_host()
         name = args.device
         if name == "auto":
-            from .host import host_matches
-
             name = next((n for n in ("orin", "rtx2070") if host_matches(load_profile(n), host)), "cpu")
         profile = load_profile(name)
         if args.iterations < 1 or args.warmup < 0:
             raise BenchError("--iterations must be >= 1 and --warmup >= 0")
-        from .host import check_host
-
         check_host(profile, host, args.allow_mismatch)  # refuse before any export or warm-up
         model = resolve_model(args)
         opts = Options(model=model, checkpoint=args.checkpoint, extra_modality=args.extra_modality,

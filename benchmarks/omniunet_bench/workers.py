@@ -31,15 +31,6 @@ def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def _pattern(height: int, width: int):
-    import numpy as np
-
-    c = np.arange(5)[:, None, None]
-    h = np.arange(height)[None, :, None]
-    w = np.arange(width)[None, None, :]
-    return (0.5 + 0.5 * np.sin(0.05 * (c + 1) * h + 0.031 * (c + 2) * w + c)).astype(np.float32)[None]
-
-
 def _serve(conn, handlers: dict[str, Any]) -> None:
     while True:
         cmd = conn.recv()
@@ -58,10 +49,9 @@ def ours_worker(conn, model_path: str, device: str, pipeline: bool) -> None:
         import numpy as np
 
         from omniunet_edge import contract
-        from omniunet_edge.normalise import normalise
-        from omniunet_edge.registration import Registrar
         from omniunet_edge.sample import synthetic_scene
         from omniunet_edge.segmenter import Segmenter
+        from omniunet_export.reference import rule_input  # torch-free
 
         t0 = time.perf_counter()
         seg = Segmenter(model_path, device=device)
@@ -70,14 +60,12 @@ def ours_worker(conn, model_path: str, device: str, pipeline: bool) -> None:
         frames = None
         if seg.calibration is not None:
             frames = synthetic_scene(seg.calibration)
-            reg = Registrar(seg.calibration)
-            depth = frames.depth.astype(np.float64)
-            norm = normalise(np.ascontiguousarray(reg.crop(frames.rgb)), reg.crop(depth), reg.register(frames.thermal, depth))
+            norm = seg.prepare(frames.rgb, frames.depth, frames.thermal)
             feeds = {contract.INPUT_IMAGE: norm.image, contract.INPUT_MODALITIES: norm.modalities}
         elif pipeline:
             raise RuntimeError(f"--pipeline needs a calibration for the {h}x{w} model (the MaRTA crop is 720x900)")
         else:
-            feeds = {contract.INPUT_IMAGE: _pattern(h, w), contract.INPUT_MODALITIES: np.ones(3, np.float32)}
+            feeds = {contract.INPUT_IMAGE: rule_input(h, w), contract.INPUT_MODALITIES: np.ones(3, np.float32)}
         wanted = [contract.OUTPUT_LABELS, contract.OUTPUT_CONFIDENCE]
         session = seg.session
         conn.send(("ok", {"session_s": session_s}))

@@ -3,14 +3,20 @@
 No trained OmniUnet weights are published. The fixture in ``tests/data/reference`` holds
 outputs of the published implementation on weights and inputs built by these rules, so any
 implementation can rebuild them from the key list alone. See that folder's README.
+
+Imports torch only inside :func:`rule_state_dict`, so :func:`rule_input` serves torch-free
+callers too (the benchmark's ONNX Runtime worker).
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
+
+if TYPE_CHECKING:
+    import torch
 
 _UNIT_WEIGHT_SUFFIXES = (
     "norm1.weight",
@@ -47,6 +53,8 @@ def rule_value(key: str, j: int, shape: tuple[int, ...]) -> np.ndarray:
 def rule_state_dict(template: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     """Rule weights for every floating tensor of ``template`` (a model's ``state_dict``);
     integer buffers keep the values the model computed itself."""
+    import torch
+
     keys = sorted(template)
     out = {}
     for j, key in enumerate(keys):

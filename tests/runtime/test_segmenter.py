@@ -62,6 +62,17 @@ def test_raw_equals_registered_pipeline(seg, scene):
     assert np.array_equal(a.labels, b.labels) and np.array_equal(a.confidence, b.confidence)
 
 
+def test_prepare_is_the_input_segment_uses(seg, scene):
+    norm = seg.prepare(scene.rgb, scene.depth, None)
+    assert norm.image.shape == (1, 5, *SMALL_SIZE) and norm.image.dtype == np.float32
+    assert norm.modalities.tolist() == [1, 1, 0] and norm.flags == {"thermal_absent": 1}
+    a = seg.segment(scene.rgb, scene.depth, None)
+    b = seg.segment_tensor(norm.image, norm.modalities)
+    assert np.array_equal(a.labels, b.labels) and np.array_equal(a.confidence, b.confidence)
+    with pytest.raises(InputError):
+        seg.prepare(scene.rgb[:-1], scene.depth, scene.thermal)
+
+
 def test_missing_thermal_switches_the_modality_off(seg, scene):
     r = seg.segment(scene.rgb, scene.depth, None)
     assert r.modalities == ("rgb", "depth") and r.flags == {"thermal_absent": 1}
