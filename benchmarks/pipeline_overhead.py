@@ -17,9 +17,8 @@ import time
 
 import numpy as np
 
-from omniunet_edge import contract
 from omniunet_edge.calibration import MARTA
-from omniunet_edge.cli import ensure_untrained_model
+from omniunet_edge.cache import ensure_untrained_model
 from omniunet_edge.registration import Registrar
 from omniunet_edge.sample import synthetic_scene
 from omniunet_edge.segmenter import Segmenter
@@ -73,14 +72,12 @@ def main() -> None:
     seg = Segmenter(model, device="cpu")
     sess = seg.session  # the same session, run bare
     norm = seg.prepare(scene.rgb, scene.depth, scene.thermal)
-    feeds = {contract.INPUT_IMAGE: norm.image, contract.INPUT_MODALITIES: norm.modalities}
-    wanted = [contract.OUTPUT_LABELS, contract.OUTPUT_CONFIDENCE]
-    sess.run(wanted, feeds)
+    sess.run(norm.image, norm.modalities)
     seg.segment(scene.rgb, scene.depth, scene.thermal)
     bare, full = [], []
     for _ in range(args.pairs):
         t0 = time.perf_counter()
-        sess.run(wanted, feeds)
+        sess.run(norm.image, norm.modalities)
         bare.append((time.perf_counter() - t0) * 1e3)
         t0 = time.perf_counter()
         seg.segment(scene.rgb, scene.depth, scene.thermal)

@@ -134,10 +134,6 @@ class Normalisation:
         )
 
 
-#: Columns kept after registration: ``frame[:, 200:1100]`` of the 1280-wide RealSense grid.
-DEFAULT_CROP = (200, 1100)
-
-
 def logits_shape(height: int, width: int, n_classes: int) -> tuple[int, int, int, int]:
     """Shape of the ``logits`` output for an input of ``(height, width)``."""
     return (1, n_classes, math.ceil(height / OUTPUT_STRIDE), math.ceil(width / OUTPUT_STRIDE))
@@ -196,6 +192,13 @@ def parse_class_file(path: str | Path) -> tuple[TerrainClass, ...]:
     return tuple(classes)
 
 
+def _crop(cols: object) -> tuple[int, int]:
+    if (not isinstance(cols, list) or len(cols) != 2
+            or any(isinstance(v, bool) or not isinstance(v, int) for v in cols)):
+        raise ValueError(f"registration crop columns must be two integers or null, got {cols!r}")
+    return cols[0], cols[1]
+
+
 def _classes_to_json(classes: Sequence[TerrainClass]) -> str:
     return json.dumps(
         [{"index": c.index, "name": c.name, "color": list(c.color), "cost": c.cost} for c in classes]
@@ -219,7 +222,10 @@ class ModelInfo:
     classes: tuple[TerrainClass, ...]
     modalities: tuple[str, ...]
     normalisation: Normalisation = field(default_factory=Normalisation)
-    crop: tuple[int, int] = DEFAULT_CROP
+    #: Columns of the depth grid the rig's crop keeps (``frame[:, c0:c1]``), as exported;
+    #: None where the export was made for no known rig. The runtime compares it with the
+    #: calibration it is given (the rig itself is :mod:`calibration`'s).
+    crop: tuple[int, int] | None = None
     untrained: bool = False
     checkpoint_sha256: str | None = None
     exporter: str | None = None
@@ -241,7 +247,7 @@ class ModelInfo:
             KEY_INPUT_SIZE: json.dumps([self.height, self.width]),
             KEY_MODALITIES: json.dumps(list(self.modalities)),
             KEY_NORMALISATION: self.normalisation.to_json(),
-            KEY_REGISTRATION_CROP: json.dumps({"columns": list(self.crop)}),
+            KEY_REGISTRATION_CROP: json.dumps({"columns": None if self.crop is None else list(self.crop)}),
             KEY_UNTRAINED: "true" if self.untrained else "false",
             KEY_PRECISION: self.precision,
         }
@@ -288,7 +294,7 @@ class ModelInfo:
                 classes=_classes_from_json(meta[KEY_CLASSES]),
                 modalities=modalities,
                 normalisation=Normalisation.from_json(meta[KEY_NORMALISATION]),
-                crop=(int(crop_cols[0]), int(crop_cols[1])),
+                crop=None if crop_cols is None else _crop(crop_cols),
                 untrained=meta[KEY_UNTRAINED] == "true",
                 checkpoint_sha256=meta.get(KEY_CHECKPOINT_SHA256),
                 exporter=meta.get(KEY_EXPORTER),
@@ -330,6 +336,9 @@ class ModelInfo:
         unknown = [m for m in self.modalities if m not in MODALITIES]
         if unknown or "rgb" not in self.modalities or len(set(self.modalities)) != len(self.modalities):
             raise ModelError(f"metadata modalities must include 'rgb' and be among {MODALITIES}, got {list(self.modalities)}")
+        if self.crop is not None and not (0 <= self.crop[0] < self.crop[1] and self.crop[1] - self.crop[0] == self.width):
+            raise ModelError(f"metadata registration crop {list(self.crop)} does not keep {self.width} columns"
+                             f" (the model's input width)")
         if self.precision not in PRECISIONS:
             raise ModelError(f"metadata precision must be one of {PRECISIONS}, got {self.precision!r}")
 

@@ -1,7 +1,14 @@
-"""Reading frame and mask files: PNG/JPG, BASEPROD CSV, NPY."""
+"""Reading frames from files: one frame (PNG/JPG, BASEPROD CSV, NPY), a ground-truth mask,
+and a folder in the labelled BASEPROD layout (:class:`LabelledSet`).
+
+Core, not evaluation: the exporter calibrates INT8 on a labelled folder, the evaluation
+scores one, and the CLIs read single frames; all of them read files the same way here.
+"""
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -70,3 +77,54 @@ def read_mask(path: Path, classes: tuple[TerrainClass, ...]) -> NDArray[np.uint8
         raise InputError(f"mask {path} has colour {tuple(int(v) for v in bad)} at {int((~found).sum())} pixels,"
                          " which is not in the model's class table")
     return order[pos].astype(np.uint8)
+
+
+@dataclass(frozen=True)
+class LabelledSet:
+    """``imgs/<id>.png``, ``depths/<id>d.csv``, ``thermals/<id>t.csv``, ``masks/<id>_mask.png``,
+    already registered and cropped to the model size."""
+
+    root: Path
+
+    def rgb(self, i: str) -> Path:
+        return self.root / "imgs" / f"{i}.png"
+
+    def depth(self, i: str) -> Path:
+        return self.root / "depths" / f"{i}d.csv"
+
+    def thermal(self, i: str) -> Path:
+        return self.root / "thermals" / f"{i}t.csv"
+
+    def mask(self, i: str) -> Path:
+        return self.root / "masks" / f"{i}_mask.png"
+
+    def frames(self, i: str, modalities: Iterable[str] = ("rgb", "depth", "thermal")):
+        """(rgb, depth, thermal) of image ``i`` as read from its files; a sensor left out of
+        ``modalities``, or whose file is missing, is None.
+
+        Raises:
+            InputError: a file is unreadable.
+        """
+        use = set(modalities)
+        rgb = read_frame(self.rgb(i), "rgb")
+        depth = read_frame(self.depth(i), "depth") if "depth" in use and self.depth(i).is_file() else None
+        thermal = read_frame(self.thermal(i), "thermal") if "thermal" in use and self.thermal(i).is_file() else None
+        return rgb, depth, thermal
+
+    def ids(self, split: Path | None = None) -> list[str]:
+        """Every image id (sorted), or those listed in ``split`` (one a line; ``#`` comments)."""
+        if not (self.root / "imgs").is_dir():
+            raise InputError(f"{self.root} is not in the labelled BASEPROD layout: no imgs/ folder")
+        if split is None:
+            ids = sorted(p.stem for p in (self.root / "imgs").glob("*.png"))
+        else:
+            if not split.is_file():
+                raise InputError(f"split file {split} does not exist")
+            ids = [line.split("#")[0].strip() for line in split.read_text().splitlines()]
+            ids = [i for i in ids if i]
+            missing = [i for i in ids if not self.rgb(i).is_file()]
+            if missing:
+                raise InputError(f"split {split} lists {len(missing)} ids without an image, e.g. {missing[:3]}")
+        if not ids:
+            raise InputError(f"no images in {self.root / 'imgs'}" + (f" for split {split}" if split else ""))
+        return ids

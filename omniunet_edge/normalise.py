@@ -11,9 +11,7 @@ code divides by zero (a constant image) or propagates NaN, this module instead:
 and says so in the flags. A frame without NaN/inf and not constant is normalised exactly as
 published (float64 arithmetic, one rounding to float32 at the end).
 
-:func:`sensor_faults` checks each whole sensor frame before registration and crop, so a
-fault is flagged even where it falls outside the part the network sees: NaN/inf pixels,
-values no sensor of the rig can produce, and a stuck (constant) frame.
+Whole-sensor-frame faults, before registration and crop, are :mod:`checks`' part.
 """
 
 from __future__ import annotations
@@ -24,22 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .contract import MODALITIES, Normalisation
-
-# Flag names. Values in Segmentation.flags are pixel counts (or 1 for a whole-frame flag).
-FLAG_NONFINITE = "{m}_nonfinite_pixels"
-FLAG_CONSTANT = "{m}_constant"
-FLAG_ABSENT = "{m}_absent"
-FLAG_UNUSED_BY_MODEL = "{m}_not_in_model"
-FLAG_RGB_CONSTANT = "rgb_constant"
-# Whole-sensor-frame faults (sensor_faults), before registration and crop.
-FLAG_FRAME_NONFINITE = "{m}_frame_nonfinite_pixels"
-FLAG_FRAME_IMPLAUSIBLE = "{m}_frame_implausible_pixels"
-FLAG_FRAME_CONSTANT = "{m}_frame_constant"
-
-#: Values a working sensor can report. Depth: metres, never negative; the RealSense z16
-#: format ends at 65.535 m. Thermal: Celsius; the Optris PI 640i's widest measuring range
-#: is -20..900 C, widened here so that only impossible values count.
-PLAUSIBLE = {"depth": (0.0, 100.0), "thermal": (-100.0, 1000.0)}
+from .flags import ABSENT, CONSTANT, NONFINITE, RGB_CONSTANT, UNUSED_BY_MODEL, flag
 
 
 @dataclass
@@ -55,33 +38,6 @@ class Normalised:
         return tuple(m for m, w in zip(MODALITIES, self.modalities) if w > 0)
 
 
-def sensor_faults(name: str, frame: NDArray) -> dict[str, int]:
-    """Faults of one whole sensor frame (``name`` "depth" in metres or "thermal" in Celsius):
-    NaN/inf pixel count, count of finite pixels outside :data:`PLAUSIBLE`, and a constant
-    frame. Empty when the frame is healthy; two passes over it in that case."""
-    lo_ok, hi_ok = PLAUSIBLE[name]
-    with np.errstate(invalid="ignore"):
-        lo, hi = frame.min(), frame.max()  # NaN propagates into both
-    if np.isfinite(lo) and np.isfinite(hi) and lo_ok <= lo and hi <= hi_ok:
-        return {FLAG_FRAME_CONSTANT.format(m=name): 1} if lo == hi else {}
-    flags: dict[str, int] = {}
-    finite = np.isfinite(frame)
-    n_bad = int(frame.size - np.count_nonzero(finite))
-    if n_bad:
-        flags[FLAG_FRAME_NONFINITE.format(m=name)] = n_bad
-        if n_bad == frame.size:
-            return flags
-        values = frame[finite]
-    else:
-        values = frame
-    n_out = int(np.count_nonzero((values < lo_ok) | (values > hi_ok)))
-    if n_out:
-        flags[FLAG_FRAME_IMPLAUSIBLE.format(m=name)] = n_out
-    if values.min() == values.max():
-        flags[FLAG_FRAME_CONSTANT.format(m=name)] = 1
-    return flags
-
-
 def minmax_channel(
     frame: NDArray, clamp: tuple[float, float], name: str, flags: dict[str, int]
 ) -> NDArray[np.float32] | None:
@@ -91,7 +47,7 @@ def minmax_channel(
     finite = np.isfinite(x)
     n_bad = int(x.size - np.count_nonzero(finite))
     if n_bad:
-        flags[FLAG_NONFINITE.format(m=name)] = n_bad
+        flags[flag(NONFINITE, name)] = n_bad
         x = np.where(finite, x, clamp[0])
     x = np.clip(x, clamp[0], clamp[1])
     if n_bad == x.size:
@@ -99,7 +55,7 @@ def minmax_channel(
     lo = float(x[finite].min()) if n_bad else float(x.min())
     hi = float(x[finite].max()) if n_bad else float(x.max())
     if hi == lo:
-        flags[FLAG_CONSTANT.format(m=name)] = 1
+        flags[flag(CONSTANT, name)] = 1
         return None
     out = (x - lo) / (hi - lo)
     if n_bad:
@@ -135,17 +91,17 @@ def normalise(
     src = rgb[..., ::-1] if bgr else rgb
     image[0, 0:3] = np.moveaxis(src, -1, 0) / np.float32(norm.rgb_scale)
     if rgb.size and int(rgb.min()) == int(rgb.max()):
-        flags[FLAG_RGB_CONSTANT] = 1
+        flags[RGB_CONSTANT] = 1
     weights = np.zeros(3, dtype=np.float32)
     weights[0] = 1.0
     for i, (name, frame, clamp) in enumerate(
         (("depth", depth_m, norm.depth_clamp), ("thermal", thermal_c, norm.thermal_clamp)), start=1
     ):
         if frame is None:
-            flags[FLAG_ABSENT.format(m=name)] = 1
+            flags[flag(ABSENT, name)] = 1
             continue
         if name not in model_modalities:
-            flags[FLAG_UNUSED_BY_MODEL.format(m=name)] = 1
+            flags[flag(UNUSED_BY_MODEL, name)] = 1
             continue
         channel = minmax_channel(frame, clamp, name, flags)
         if channel is not None:

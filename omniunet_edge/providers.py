@@ -13,12 +13,15 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from .cache import tensorrt_dir
 from .errors import ProviderError
 
 TENSORRT = "TensorrtExecutionProvider"
 CUDA = "CUDAExecutionProvider"
 CPU = "CPUExecutionProvider"
 DEVICES = {"tensorrt": TENSORRT, "cuda": CUDA, "cpu": CPU}
+#: What a ``device=`` argument (and every CLI's ``--device``) accepts.
+DEVICE_CHOICES = ("auto", *DEVICES)
 AUTO_ORDER = (TENSORRT, CUDA, CPU)
 
 
@@ -81,7 +84,7 @@ def resolve_providers(device: str, available: Sequence[str]) -> list[str]:
         chosen = [p for p in AUTO_ORDER if p in available]
         return chosen or [CPU]
     if device not in DEVICES:
-        raise ProviderError(f"device must be one of auto, {', '.join(DEVICES)}; got {device!r}")
+        raise ProviderError(f"device must be one of {', '.join(DEVICE_CHOICES)}; got {device!r}")
     wanted = DEVICES[device]
     if wanted not in available:
         raise ProviderError(
@@ -90,14 +93,6 @@ def resolve_providers(device: str, available: Sequence[str]) -> list[str]:
         )
     below = AUTO_ORDER[AUTO_ORDER.index(wanted):]
     return [p for p in below if p in available or p == CPU]
-
-
-def default_cache_dir() -> Path:
-    """Per-user cache: $OMNIUNET_CACHE, else $XDG_CACHE_HOME/omniunet-edge, else ~/.cache/omniunet-edge."""
-    if os.environ.get("OMNIUNET_CACHE"):
-        return Path(os.environ["OMNIUNET_CACHE"])
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(base) / "omniunet-edge"
 
 
 def engine_cache_key(model_sha256: str, trt_version: str | None, options: Sequence[str] = ()) -> str:
@@ -134,7 +129,7 @@ def tensorrt_options(cfg: TensorRTConfig, model_sha256: str, trt_version: str | 
         "trt_engine_cache_enable": _flag(cfg.engine_cache),
         "trt_timing_cache_enable": _flag(cfg.timing_cache),
     }
-    root = cfg.cache_dir or default_cache_dir() / "tensorrt"
+    root = cfg.cache_dir or tensorrt_dir()
     if cfg.engine_cache:
         key = engine_cache_key(model_sha256, trt_version, (f"fp16={cfg.fp16}", f"ln32={cfg.layer_norm_fp32_fallback}"))
         opts["trt_engine_cache_path"] = str(root / key)

@@ -1,29 +1,48 @@
 """One benchmark run: the paper's protocol done right, ours and the baseline interleaved,
-and the JSON record that holds it (schema in ``benchmarks/README.md``)."""
+and the typed record that holds it (:mod:`.records`; JSON schema in ``benchmarks/README.md``).
+
+:func:`run_benchmark` is in two steps:
+
+- :func:`measure` starts the worker processes (ours, and the baseline, control and pipeline
+  sides where asked), runs them interleaved (:func:`interleave`) and returns the raw
+  :class:`Measurement`: the timed series by side and each worker's report;
+- :func:`build_record` turns that into a :class:`~.records.BenchRecord`, one small function
+  per part (:func:`profile_record`, :func:`model_record`, :func:`baseline_record`,
+  :func:`pipeline_record`, :func:`ratios_record`, :func:`memory_record`, :func:`project`).
+
+:func:`format_table` renders a record as the human-readable table and :func:`write_record`
+writes it under ``benchmarks/results/``.
+"""
 
 from __future__ import annotations
 
 import datetime as dt
-import json
 import platform
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from omniunet_edge.contract import ModelInfo, sha256_file
 
-from . import __version__
+from . import __version__, records
 from .flops import count_graph, roofline
 from .host import Host, check_host
 from .profiles import BenchError, Mode, Profile, load_profile, measure_cpu_mode
-from .stats import pair_ratio, summarize
+from .records import (
+    Baseline, BaselineMemory, BenchRecord, Memory, ModelRecord, Pipeline, ProfileRecord, ProjectionRecord,
+    ProjectionUnavailable, Protocol, Ratio, Ratios, Roofline, Setup, Summary,
+)
+from .stats import pair_ratio
 from .workers import Worker, start_ours, start_torch
 
-SCHEMA = "omniunet-bench/1"
+SCHEMA = records.SCHEMA  # defined in records; kept here too
 RESULTS = Path(__file__).resolve().parent.parent / "results"
+#: The sides of a run, as named in ``protocol.interleaved`` (in this order where they run).
+OURS, BASELINE, CONTROL, PIPELINE = "ours", "baseline", "control", "pipeline"
+BASELINE_KIND = "torch eager fp32"
 
 
 @dataclass(frozen=True)
@@ -40,6 +59,20 @@ class Options:
     settle_s: float = 0.2
     mode: str | None = None
     allow_mismatch: bool = False
+
+
+@dataclass
+class Measurement:
+    """What the workers gave, before any statistics."""
+
+    series: dict[str, list[float]]  # side -> timings in ms, warm-up excluded; keys in the order the sides ran
+    worker_start_s: float
+    session_s: float
+    first_run_ms: float  # ours' first call: TensorRT builds or loads its engine here
+    ours_info: dict  # ours' "info": providers, node_assignment, peak_rss_mb
+    baseline_info: dict | None = None  # the baseline's "info": peak_rss_mb, gpu_peak_mb
+    baseline_device: str | None = None
+    pipeline_runs: list[dict] = field(default_factory=list)  # every pipeline call, warm-up included
 
 
 def ort_device(profile: Profile) -> str:
@@ -73,8 +106,8 @@ def interleave(sides: Sequence[Callable[[], float]], iterations: int, warmup: in
 
 
 def run_benchmark(profile: Profile, host: Host, opts: Options, argv: Sequence[str],
-                  progress: Callable[[int], None] | None = None) -> dict:
-    """Measure and return the JSON record. Raises :class:`BenchError` for a bad request."""
+                  progress: Callable[[int], None] | None = None) -> BenchRecord:
+    """Measure and return the record. Raises :class:`BenchError` for a bad request."""
     on_own_hardware = check_host(profile, host, opts.allow_mismatch)
     info = _model_info(opts.model)
     if info.precision != opts.precision:
@@ -83,6 +116,12 @@ def run_benchmark(profile: Profile, host: Host, opts: Options, argv: Sequence[st
             f" {opts.precision} first (this model offers {info.precision} only)"
         )
     mode = measure_cpu_mode() if profile.kind == "cpu" else profile.mode(opts.mode)
+    m = measure(profile, opts, progress)
+    return build_record(profile, mode, host, on_own_hardware, info, opts, argv, m)
+
+
+def measure(profile: Profile, opts: Options, progress: Callable[[int], None] | None = None) -> Measurement:
+    """Start the workers, run their sides interleaved, collect their reports, stop them."""
     workers: list[Worker] = []
     try:
         t0 = time.perf_counter()
@@ -90,91 +129,123 @@ def run_benchmark(profile: Profile, host: Host, opts: Options, argv: Sequence[st
         workers.append(ours)
         start_s = time.perf_counter() - t0
         first_ms = ours.call("run")  # TensorRT builds or loads its engine here
-        sides: list[Callable[[], float]] = [lambda: ours.call("run")]
-        names = ["ours"]
+        sides: dict[str, Callable[[], float]] = {OURS: lambda: ours.call("run")}
+        base: Worker | None = None
         tdev = None
         if opts.baseline == "torch" or opts.control:
             tdev = torch_device(profile)
             base = start_torch(opts.model, opts.checkpoint, opts.extra_modality, tdev)
             workers.append(base)
-            sides.append(lambda: base.call("run"))
-            names.append("baseline")
+            sides[BASELINE] = lambda: base.call("run")
             if opts.control:
                 twin = start_torch(opts.model, opts.checkpoint, opts.extra_modality, tdev, name="control")
                 workers.append(twin)
-                sides.append(lambda: twin.call("run"))
-                names.append("control")
+                sides[CONTROL] = lambda: twin.call("run")
         pipe_runs: list[dict] = []
         if opts.pipeline:
             def pipeline_side() -> float:
                 r = ours.call("pipeline")
                 pipe_runs.append(r)
                 return r["total_ms"]
-            sides.append(pipeline_side)
-            names.append("pipeline")
-        series = dict(zip(names, interleave(sides, opts.iterations, opts.warmup, opts.settle_s, progress)))
+            sides[PIPELINE] = pipeline_side
+        timed = interleave(list(sides.values()), opts.iterations, opts.warmup, opts.settle_s, progress)
+        series = dict(zip(sides, timed))
         ours_info = ours.call("info")
-        base_info = workers[1].call("info") if len(workers) > 1 else None
+        base_info = base.call("info") if base is not None else None
     finally:
         for w in workers:
             w.stop()
+    return Measurement(series=series, worker_start_s=start_s, session_s=ours.ready["session_s"], first_run_ms=first_ms,
+                       ours_info=ours_info, baseline_info=base_info, baseline_device=tdev, pipeline_runs=pipe_runs)
 
-    record: dict = {
-        "schema": SCHEMA,
-        "created": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
-        "command": ["omniunet-bench", *argv],
-        "versions": _versions(),
-        "host": host.to_dict(),
-        "on_profile_hardware": on_own_hardware,
-        "profile": {"name": profile.name, "title": profile.title, "mode": mode.name, "paper_ms": profile.paper_ms,
-                    "paper_note": profile.paper_note, "fp32_tflops": mode.fp32_tflops,
-                    "peak_tflops": mode.peak_tflops(opts.precision), "memory_gbs": mode.memory_gbs,
-                    "sources": list(profile.sources)},
-        "model": {"path": str(opts.model), "sha256": sha256_file(opts.model), "precision": info.precision,
-                  "height": info.height, "width": info.width, "untrained": info.untrained,
-                  "modalities": list(info.modalities)},
-        "providers": ours_info["providers"],
-        "node_assignment": ours_info["node_assignment"],
-        "protocol": {"iterations": opts.iterations, "warmup_excluded": opts.warmup, "interleaved": names,
-                     "settle_s": opts.settle_s, "synchronised": True, "worker_processes": True},
-        "setup": {"ours_worker_start_s": start_s, "ours_session_s": ours.ready["session_s"],
-                  "ours_first_run_ms": first_ms},
-        "ours": summarize(series["ours"]),
-        "baseline": None,
-        "control": None,
-        "pipeline": None,
-        "ratios": {},
-        "memory": {"ours_peak_rss_mb": ours_info["peak_rss_mb"]},
-        "projection": None,
-    }
+
+def build_record(profile: Profile, mode: Mode, host: Host, on_profile_hardware: bool, info: ModelInfo,
+                 opts: Options, argv: Sequence[str], m: Measurement) -> BenchRecord:
+    """The record of a measurement."""
+    ours = Summary.of(m.series[OURS])
+    baseline = baseline_record(m)
+    return BenchRecord(
+        created=dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
+        command=("omniunet-bench", *argv),
+        versions=_versions(),
+        host=host,
+        on_profile_hardware=on_profile_hardware,
+        profile=profile_record(profile, mode, opts.precision),
+        model=model_record(opts.model, info),
+        providers=tuple(m.ours_info["providers"]),
+        node_assignment=m.ours_info["node_assignment"],
+        protocol=Protocol(iterations=opts.iterations, warmup_excluded=opts.warmup, interleaved=tuple(m.series),
+                          settle_s=opts.settle_s),
+        setup=Setup(ours_worker_start_s=m.worker_start_s, ours_session_s=m.session_s, ours_first_run_ms=m.first_run_ms),
+        ours=ours,
+        baseline=baseline,
+        control=Summary.of(m.series[CONTROL]) if CONTROL in m.series else None,
+        pipeline=pipeline_record(m, opts.warmup),
+        ratios=ratios_record(profile, m, ours, baseline),
+        memory=memory_record(m),
+        projection=project(opts.model, mode, opts.precision),
+    )
+
+
+def profile_record(profile: Profile, mode: Mode, precision: str) -> ProfileRecord:
+    return ProfileRecord(name=profile.name, title=profile.title, mode=mode.name, paper_ms=profile.paper_ms,
+                         paper_note=profile.paper_note, fp32_tflops=mode.fp32_tflops,
+                         peak_tflops=mode.peak_tflops(precision), memory_gbs=mode.memory_gbs,
+                         sources=tuple(profile.sources))
+
+
+def model_record(path: Path, info: ModelInfo) -> ModelRecord:
+    return ModelRecord(path=str(path), sha256=sha256_file(path), precision=info.precision, height=info.height,
+                       width=info.width, untrained=info.untrained, modalities=tuple(info.modalities))
+
+
+def baseline_record(m: Measurement) -> Baseline | None:
+    if BASELINE not in m.series:
+        return None
+    return Baseline(kind=BASELINE_KIND, device=m.baseline_device, stats=Summary.of(m.series[BASELINE]))
+
+
+def pipeline_record(m: Measurement, warmup: int) -> Pipeline | None:
+    """The pipeline's total and its stages (the stage timings of the warm-up calls dropped)."""
+    if PIPELINE not in m.series:
+        return None
+    runs = m.pipeline_runs[warmup:]
+    stages = {k: Summary.of([r["stages"][k] for r in runs]) for k in m.pipeline_runs[0]["stages"]}
+    return Pipeline(total=Summary.of(m.series[PIPELINE]), stages=stages)
+
+
+def ratios_record(profile: Profile, m: Measurement, ours: Summary, baseline: Baseline | None) -> Ratios:
+    """The ratios of what was measured, in the order the JSON record has always listed them."""
+    s = m.series
+    r: dict[Ratio, float] = {}
     if profile.paper_ms:
-        record["ratios"]["ours_mean_over_paper"] = record["ours"]["mean_ms"] / profile.paper_ms
-    if "baseline" in series:
-        record["baseline"] = {"kind": "torch eager fp32", "device": tdev, **summarize(series["baseline"])}
-        record["ratios"]["ours_over_baseline_median_pair"] = pair_ratio(series["ours"], series["baseline"])
+        r[Ratio.OURS_MEAN_OVER_PAPER] = ours.mean_ms / profile.paper_ms
+    if baseline is not None:
+        r[Ratio.OURS_OVER_BASELINE] = pair_ratio(s[OURS], s[BASELINE])
         if profile.paper_ms:
-            record["ratios"]["baseline_mean_over_paper"] = record["baseline"]["mean_ms"] / profile.paper_ms
-        record["memory"]["baseline_peak_rss_mb"] = base_info["peak_rss_mb"]
-        record["memory"]["baseline_gpu_peak_mb"] = base_info["gpu_peak_mb"]
-    if "control" in series:
-        record["control"] = summarize(series["control"])
-        record["ratios"]["control_over_baseline_median_pair"] = pair_ratio(series["control"], series["baseline"])
-    if opts.pipeline:
-        stages = {k: summarize([r["stages"][k] for r in pipe_runs[opts.warmup:]]) for k in pipe_runs[0]["stages"]}
-        record["pipeline"] = {"total": summarize(series["pipeline"]), "stages": stages}
-        record["ratios"]["pipeline_over_bare_median_pair"] = pair_ratio(series["pipeline"], series["ours"])
-    record["projection"] = project(opts.model, mode, opts.precision)
-    return record
+            r[Ratio.BASELINE_MEAN_OVER_PAPER] = baseline.stats.mean_ms / profile.paper_ms
+    if CONTROL in s:
+        r[Ratio.CONTROL_OVER_BASELINE] = pair_ratio(s[CONTROL], s[BASELINE])
+    if PIPELINE in s:
+        r[Ratio.PIPELINE_OVER_BARE] = pair_ratio(s[PIPELINE], s[OURS])
+    return Ratios(r)
 
 
-def project(model: Path, mode: Mode, precision: str) -> dict | None:
+def memory_record(m: Measurement) -> Memory:
+    base = m.baseline_info
+    return Memory(ours_peak_rss_mb=m.ours_info["peak_rss_mb"],
+                  baseline=None if base is None else BaselineMemory(base["peak_rss_mb"], base["gpu_peak_mb"]))
+
+
+def project(model: Path, mode: Mode, precision: str) -> ProjectionRecord:
+    """The roofline projection of ``model`` at ``mode``'s peaks, or why there is none."""
     import onnx
 
     try:
         costs = count_graph(onnx.load(str(model)), precision)
-        return roofline(costs, mode, precision).to_dict()
+        return Roofline.from_dict(roofline(costs, mode, precision).to_dict())
     except ValueError as exc:
-        return {"kind": "projection unavailable", "reason": str(exc)}
+        return ProjectionUnavailable(kind="projection unavailable", reason=str(exc))
 
 
 def _model_info(path: Path) -> ModelInfo:
@@ -203,72 +274,69 @@ def _versions() -> dict:
     return v
 
 
-def format_table(record: dict) -> str:
+def format_table(record: BenchRecord) -> str:
     """The human-readable table of one record."""
-    prof = record["profile"]
-    host = record["host"]
-    label = "" if record["on_profile_hardware"] else f"  [NOT a {prof['title']}: measured on this host]"
-    cols = ("mean_ms", "p50_ms", "p90_ms", "p99_ms", "min_ms", "max_ms", "std_ms", "fps")
+    prof, host, model, proto = record.profile, record.host, record.model, record.protocol
+    label = "" if record.on_profile_hardware else f"  [NOT a {prof.title}: measured on this host]"
+    cols = Summary.COLUMNS
     lines = [
-        f"profile {prof['name']} ({prof['title']}, mode {prof['mode']}){label}",
-        f"host: {host['jetson_model'] or host['gpu_name'] or 'no GPU'}; CPU {host['cpu_model']} ({host['cpu_count']} cores)",
-        f"model {Path(record['model']['path']).name} {record['model']['height']}x{record['model']['width']}"
-        f" {record['model']['precision']}{' (untrained)' if record['model']['untrained'] else ''};"
-        f" {record['protocol']['iterations']} iterations, {record['protocol']['warmup_excluded']} warm-up excluded,"
-        f" interleaved {' / '.join(record['protocol']['interleaved'])} in separate processes",
+        f"profile {prof.name} ({prof.title}, mode {prof.mode}){label}",
+        f"host: {host.jetson_model or host.gpu_name or 'no GPU'}; CPU {host.cpu_model} ({host.cpu_count} cores)",
+        f"model {Path(model.path).name} {model.height}x{model.width}"
+        f" {model.precision}{' (untrained)' if model.untrained else ''};"
+        f" {proto.iterations} iterations, {proto.warmup_excluded} warm-up excluded,"
+        f" interleaved {' / '.join(proto.interleaved)} in separate processes",
         "",
         f"{'row':<44}" + "".join(f"{c.replace('_ms', ''):>9}" for c in cols),
     ]
-    papers = [(f"paper: torch eager, {prof['name']}", prof["paper_ms"])] if prof["paper_ms"] else [
+    papers = [(f"paper: torch eager, {prof.name}", prof.paper_ms)] if prof.paper_ms else [
         (f"paper: torch eager, {p.name} (reference only)", p.paper_ms) for p in map(load_profile, ("rtx2070", "orin"))
     ]
     for label, ms in papers:
         lines.append(f"{label:<44}{ms:>9.1f}" + " " * 54 + f"{1000 / ms:>9.2f}")
 
-    def row(name: str, s: dict) -> str:
-        return f"{name:<44}" + "".join(f"{s[c]:>9.1f}" if c != "fps" else f"{s[c]:>9.2f}" for c in cols)
+    def row(name: str, s: Summary) -> str:
+        return f"{name:<44}" + "".join(f"{getattr(s, c):>9.1f}" if c != "fps" else f"{getattr(s, c):>9.2f}"
+                                       for c in cols)
 
-    if record["baseline"]:
-        lines.append(row(f"baseline: torch eager fp32, {record['baseline']['device']} (here)", record["baseline"]))
-    if record["control"]:
-        lines.append(row("control: a second torch eager worker (here)", record["control"]))
-    lines.append(row(f"ours: ONNX Runtime {record['providers'][0].replace('ExecutionProvider', '')} (here)", record["ours"]))
-    if record["pipeline"]:
-        lines.append(row("ours: Segmenter on raw frames (here)", record["pipeline"]["total"]))
-        st = record["pipeline"]["stages"]
-        lines.append("  stages (mean ms): " + ", ".join(f"{k} {v['mean_ms']:.1f}" for k, v in st.items()))
+    if record.baseline is not None:
+        lines.append(row(f"baseline: torch eager fp32, {record.baseline.device} (here)", record.baseline.stats))
+    if record.control is not None:
+        lines.append(row("control: a second torch eager worker (here)", record.control))
+    lines.append(row(f"ours: ONNX Runtime {record.providers[0].replace('ExecutionProvider', '')} (here)", record.ours))
+    if record.pipeline is not None:
+        lines.append(row("ours: Segmenter on raw frames (here)", record.pipeline.total))
+        st = record.pipeline.stages
+        lines.append("  stages (mean ms): " + ", ".join(f"{k} {v.mean_ms:.1f}" for k, v in st.items()))
     lines.append("")
-    r = record["ratios"]
-    names = {
-        "ours_over_baseline_median_pair": "ours / baseline (median of per-pair ratios)",
-        "control_over_baseline_median_pair": "control / baseline (fairness check, ideal 1.0)",
-        "pipeline_over_bare_median_pair": "pipeline / bare session (median of per-pair ratios)",
-        "ours_mean_over_paper": "ours mean / paper",
-        "baseline_mean_over_paper": "baseline mean / paper",
-    }
-    for key, text in names.items():
-        if key in r:
-            lines.append(f"{text:<54}{r[key]:>8.3f}")
-    p = record["projection"]
-    if p and "lower_bound_ms" in p:
+    for ratio in Ratio:
+        if ratio in record.ratios:
+            lines.append(f"{ratio.text:<54}{record.ratios[ratio]:>8.3f}")
+    p = record.projection
+    if isinstance(p, Roofline):
         lines.append(
-            f"roofline PROJECTION (not a measurement), {prof['name']} {prof['mode']} {p['precision']}:"
-            f" {p['gflop']:.1f} GFLOP, {p['megabytes']:.0f} MB moved -> >= {p['lower_bound_ms']:.1f} ms"
-            f" (peak {prof['peak_tflops'] or 0:.3g} TFLOPS, {prof['memory_gbs'] or 0:.3g} GB/s)"
+            f"roofline PROJECTION (not a measurement), {prof.name} {prof.mode} {p.precision}:"
+            f" {p.gflop:.1f} GFLOP, {p.megabytes:.0f} MB moved -> >= {p.lower_bound_ms:.1f} ms"
+            f" (peak {prof.peak_tflops or 0:.3g} TFLOPS, {prof.memory_gbs or 0:.3g} GB/s)"
         )
-    mem = record["memory"]
-    lines.append("peak RSS: ours {:.0f} MB".format(mem["ours_peak_rss_mb"])
-                 + (", baseline {:.0f} MB".format(mem["baseline_peak_rss_mb"]) if "baseline_peak_rss_mb" in mem else "")
-                 + (", baseline GPU {:.0f} MB".format(mem["baseline_gpu_peak_mb"]) if mem.get("baseline_gpu_peak_mb") else ""))
-    lines.append(f"setup: session {record['setup']['ours_session_s']:.1f} s, first run {record['setup']['ours_first_run_ms']:.0f} ms"
+    mem = record.memory
+    base_mem = mem.baseline
+    lines.append(f"peak RSS: ours {mem.ours_peak_rss_mb:.0f} MB"
+                 + (f", baseline {base_mem.peak_rss_mb:.0f} MB" if base_mem is not None else "")
+                 + (f", baseline GPU {base_mem.gpu_peak_mb:.0f} MB" if base_mem is not None and base_mem.gpu_peak_mb
+                    else ""))
+    setup = record.setup
+    lines.append(f"setup: session {setup.ours_session_s:.1f} s, first run {setup.ours_first_run_ms:.0f} ms"
                  " (includes a TensorRT engine build where TensorRT runs)")
     return "\n".join(lines)
 
 
-def write_record(record: dict, path: Path | None = None) -> Path:
+def write_record(record: BenchRecord, path: Path | None = None) -> Path:
+    """Write the record's JSON (:meth:`BenchRecord.to_json`) to ``path``, by default to
+    ``RESULTS/<created, compact>_<profile>_<H>x<W>.json``."""
     if path is None:
         RESULTS.mkdir(parents=True, exist_ok=True)
-        stamp = record["created"].replace(":", "").replace("-", "")[:15]
-        path = RESULTS / f"{stamp}_{record['profile']['name']}_{record['model']['height']}x{record['model']['width']}.json"
-    path.write_text(json.dumps(record, indent=2) + "\n")
+        stamp = record.created.replace(":", "").replace("-", "")[:15]
+        path = RESULTS / f"{stamp}_{record.profile.name}_{record.model.height}x{record.model.width}.json"
+    path.write_text(record.to_json())
     return path

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -44,15 +43,15 @@ def build_parser() -> argparse.ArgumentParser:
 def resolve_model(args: argparse.Namespace) -> Path:
     if args.model:
         return args.model
-    from omniunet_edge.cli import ensure_untrained_model
+    from omniunet_edge.cache import ensure_untrained_model
 
     if args.checkpoint is None:
         return ensure_untrained_model(args.height, args.width)
+    from omniunet_edge.cache import checkpoint_model_path
     from omniunet_edge.contract import sha256_file
-    from omniunet_edge.providers import default_cache_dir
     from omniunet_export.exporter import export_onnx
 
-    out = default_cache_dir() / "models" / f"{sha256_file(args.checkpoint)[:16]}_{args.height}x{args.width}.onnx"
+    out = checkpoint_model_path(sha256_file(args.checkpoint), args.height, args.width)
     if not out.is_file():
         export_onnx(args.checkpoint, out, height=args.height, width=args.width, extra_modality=args.extra_modality)
     return out
@@ -87,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     print(format_table(record))
     if args.json:
-        args.json.write_text(json.dumps(record, indent=2) + "\n")
+        args.json.write_text(record.to_json())
     if args.record:
         from .table import update_readme
 

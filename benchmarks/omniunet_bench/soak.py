@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from omniunet_edge.cache import small_model_path
 from omniunet_edge.calibration import Calibration
 from omniunet_edge.errors import InputError
 from omniunet_edge.sample import SMALL_ARCHITECTURE, SMALL_RIG, synthetic_scene
@@ -158,11 +159,11 @@ def run_soak(
     return report
 
 
-def small_model(cache_dir: Path) -> Path:
+def small_model(path: Path | None = None) -> Path:
     """The reduced architecture (SMALL_ARCHITECTURE), untrained, at the SMALL_RIG size;
-    exported once into ``cache_dir``."""
+    exported once to ``path`` (default: its place in the model cache)."""
     h, w = SMALL_RIG.output_size
-    path = cache_dir / f"omniunet_small_untrained_{h}x{w}.onnx"
+    path = path or small_model_path(h, w)
     if not path.is_file():
         from omniunet_export.exporter import export_onnx
         from omniunet_export.model import OmniUnetConfig

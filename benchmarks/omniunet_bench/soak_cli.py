@@ -8,8 +8,8 @@ import sys
 from pathlib import Path
 
 from omniunet_edge.calibration import Calibration
+from omniunet_edge.cli.common import add_device
 from omniunet_edge.errors import OmniUnetError
-from omniunet_edge.providers import default_cache_dir
 from omniunet_edge.sample import rig_for
 from omniunet_edge.segmenter import Segmenter
 
@@ -26,7 +26,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--calibration", type=Path, help="calibration JSON (default: the small rig or MaRTA, by model size)")
     p.add_argument("--frames", type=int, default=10_000)
     p.add_argument("--warmup", type=int, default=100, help="frames left out of the first latency window")
-    p.add_argument("--device", default="cpu", choices=("auto", "tensorrt", "cuda", "cpu"))
+    add_device(p, default="cpu")
     p.add_argument("--json", type=Path, help="write the full report (RSS samples, every latency) here")
     return p
 
@@ -37,7 +37,7 @@ def main(argv: list[str] | None = None) -> int:
         print("omniunet-soak: --frames must be at least 20", file=sys.stderr)
         return 2
     try:
-        model = args.model or small_model(default_cache_dir() / "models")
+        model = args.model or small_model()
         seg = Segmenter(model, device=args.device)
         cal = Calibration.load(args.calibration) if args.calibration else rig_for(seg.size)
         if cal is None:

@@ -48,7 +48,6 @@ def ours_worker(conn, model_path: str, device: str, pipeline: bool) -> None:
     try:
         import numpy as np
 
-        from omniunet_edge import contract
         from omniunet_edge.sample import synthetic_scene
         from omniunet_edge.segmenter import Segmenter
         from omniunet_export.reference import rule_input  # torch-free
@@ -61,12 +60,11 @@ def ours_worker(conn, model_path: str, device: str, pipeline: bool) -> None:
         if seg.calibration is not None:
             frames = synthetic_scene(seg.calibration)
             norm = seg.prepare(frames.rgb, frames.depth, frames.thermal)
-            feeds = {contract.INPUT_IMAGE: norm.image, contract.INPUT_MODALITIES: norm.modalities}
+            image, modalities = norm.image, norm.modalities
         elif pipeline:
             raise RuntimeError(f"--pipeline needs a calibration for the {h}x{w} model (the MaRTA crop is 720x900)")
         else:
-            feeds = {contract.INPUT_IMAGE: rule_input(h, w), contract.INPUT_MODALITIES: np.ones(3, np.float32)}
-        wanted = [contract.OUTPUT_LABELS, contract.OUTPUT_CONFIDENCE]
+            image, modalities = rule_input(h, w), np.ones(3, np.float32)
         session = seg.session
         conn.send(("ok", {"session_s": session_s}))
     except Exception:
@@ -75,7 +73,7 @@ def ours_worker(conn, model_path: str, device: str, pipeline: bool) -> None:
 
     def run() -> float:
         t = time.perf_counter()
-        session.run(wanted, feeds)  # outputs land in host memory: the GPU work is finished
+        session.run(image, modalities)  # outputs land in host memory: the GPU work is finished
         return (time.perf_counter() - t) * 1e3
 
     def run_pipeline() -> dict:

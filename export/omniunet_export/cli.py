@@ -1,6 +1,9 @@
 """``omniunet-export``: checkpoint -> verified ONNX. Thin over :func:`exporter.export_onnx`.
 
 Imports torch only after the arguments are parsed, so ``--help`` works without it.
+
+``--calibration DIR`` is the deprecated spelling of ``--int8-frames DIR`` (kept for one
+release: it parses to the same option and prints one deprecation line on stderr).
 """
 
 from __future__ import annotations
@@ -11,8 +14,24 @@ import sys
 import time
 from pathlib import Path
 
-from omniunet_edge.contract import DEFAULT_HEIGHT, DEFAULT_OPSET, DEFAULT_WIDTH
+from omniunet_edge.contract import DEFAULT_HEIGHT, DEFAULT_OPSET, DEFAULT_WIDTH, PRECISIONS
 from omniunet_edge.errors import OmniUnetError
+
+
+class _DeprecatedAlias(argparse.Action):
+    """Stores like the option it stands for (same ``dest``) and warns once on stderr."""
+
+    def __init__(self, option_strings, dest, replacement: str, **kwargs) -> None:
+        self.replacement = replacement
+        self.warned = False
+        super().__init__(option_strings, dest, **kwargs)
+
+    def __call__(self, parser, namespace, values, option_string=None) -> None:
+        if not self.warned:
+            self.warned = True
+            print(f"{parser.prog}: warning: {option_string} is deprecated and will be removed in the next"
+                  f" release; use {self.replacement}", file=sys.stderr)
+        setattr(namespace, self.dest, values)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -29,10 +48,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--opset", type=int, default=DEFAULT_OPSET, help="ONNX opset (default %(default)s)")
     p.add_argument("--no-verify", action="store_true", help="skip the ONNX Runtime vs PyTorch comparison")
     p.add_argument("--untrained", action="store_true", help="no checkpoint: published architecture, seeded random weights")
-    p.add_argument("--precision", choices=("fp32", "int8", "fp16"), default="fp32",
+    p.add_argument("--precision", choices=PRECISIONS, default="fp32",
                    help="int8: static QDQ calibrated on frames; fp16: for CUDA/TensorRT (default %(default)s)")
-    p.add_argument("--calibration", type=Path,
+    p.add_argument("--int8-frames", type=Path, metavar="DIR",
                    help="labelled frames (BASEPROD layout) to calibrate INT8 and measure agreement on (default: synthetic scenes)")
+    p.add_argument("--calibration", dest="int8_frames", type=Path, metavar="DIR", action=_DeprecatedAlias,
+                   replacement="--int8-frames",
+                   help="deprecated alias of --int8-frames, removed in the next release")
     p.add_argument("--int8-symmetric", action="store_true", help="INT8 activations with zero point 0 (TensorRT)")
     p.add_argument("--min-agreement", type=float, help="label agreement with FP32 to require (default: int8 0.99, fp16 0.995)")
     p.add_argument("--check-tensorrt", action="store_true",
@@ -83,7 +105,7 @@ def main(argv: list[str] | None = None) -> int:
             untrained=args.untrained,
             extra_modality=args.extra_modality,
             precision=args.precision,
-            calibration=args.calibration,
+            int8_frames=args.int8_frames,
             int8_symmetric=args.int8_symmetric,
             min_agreement=args.min_agreement,
         )

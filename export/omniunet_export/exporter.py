@@ -4,6 +4,10 @@ The legacy TorchScript exporter turns the decoder's ``diff // 2`` into an ONNX i
 division that truncates instead of flooring, cropping the wrong side; this module uses the
 dynamo exporter at a fixed input size, checks that no ``Shape`` node survived, and compares
 the file under ONNX Runtime against PyTorch before it is kept.
+
+The graph is traced from :class:`wrapper.SegmentationGraph`, which applies the fixed-size
+rewrites to an export-time view of the model; the model passed in is not changed (the
+verification's PyTorch baseline runs its one forward path), so nothing is undone afterwards.
 """
 
 from __future__ import annotations
@@ -12,6 +16,7 @@ import itertools
 import logging
 import os
 import time
+import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,10 +28,11 @@ import torch
 from omniunet_edge import contract
 from omniunet_edge.contract import ModelInfo, TerrainClass
 from omniunet_edge.errors import ExportError
+from omniunet_edge.sample import rig_for
 
 from . import __version__
 from .checkpoint import load_checkpoint
-from .model import OmniUnet, OmniUnetConfig, fix_input_size
+from .model import OmniUnet, OmniUnetConfig
 from .reference import rule_input
 from .wrapper import SegmentationGraph, reference_postprocess
 
@@ -195,9 +201,10 @@ def export_onnx(
     extra_modality: str | None = None,
     untrained_config: OmniUnetConfig | None = None,
     precision: str = "fp32",
-    calibration: str | Path | None = None,
+    int8_frames: str | Path | None = None,
     int8_symmetric: bool = False,
     min_agreement: float | None = None,
+    calibration: str | Path | None = None,
 ) -> Path:
     """Export an OmniUnet checkpoint to one self-contained, verified ONNX file.
 
@@ -206,7 +213,10 @@ def export_onnx(
             None together with ``untrained=True``.
         out_path: where the ``.onnx`` file goes. It is written atomically: a failed export
             or verification leaves no file there.
-        height, width: the fixed input size, (720, 900) in the published setting.
+        height, width: the fixed input size, (720, 900) in the published setting. Where
+            a built-in rig (MaRTA, or the small test rig) crops frames to this size, its
+            registration crop is recorded in the metadata and the runtime refuses a
+            calibration with another crop; at other sizes no crop is recorded.
         classes: class table; a path in the published ``index name r g b [cost]`` format,
             a sequence of :class:`TerrainClass`, or None for BASEPROD.
         opset: ONNX opset of the graph.
@@ -219,16 +229,24 @@ def export_onnx(
         precision: ``"fp32"``, ``"int8"`` (static QDQ, calibrated) or ``"fp16"``; the FP32
             graph is exported and verified first, the lower-precision one must then agree
             with it (see :mod:`precision`).
-        calibration: folder of labelled frames (BASEPROD layout) to calibrate INT8 on and
+        int8_frames: folder of labelled frames (BASEPROD layout) to calibrate INT8 on and
             to measure agreement on; default the synthetic scenes.
         int8_symmetric: INT8 activations with zero point 0 (for TensorRT).
         min_agreement: label agreement the lowered graph must reach (default: 99 % INT8,
             99.5 % FP16).
+        calibration: deprecated alias of ``int8_frames`` (DeprecationWarning); removed in
+            the next release.
 
     Raises:
         CheckpointError: the checkpoint cannot be loaded.
         ExportError: export, graph check or verification failed.
     """
+    if calibration is not None:
+        warnings.warn("export_onnx(calibration=...) is deprecated; use int8_frames=...", DeprecationWarning,
+                      stacklevel=2)
+        if int8_frames is not None:
+            raise TypeError("export_onnx: give int8_frames or its deprecated alias calibration, not both")
+        int8_frames = calibration
     if height < 1 or width < 1:
         raise ExportError(f"input size must be positive, got {height}x{width}")
     if precision not in contract.PRECISIONS:
@@ -254,6 +272,7 @@ def export_onnx(
         exporter=f"omniunet-export {__version__} (torch {torch.__version__}, onnx {onnx.__version__})",
         opset=opset,
         architecture=architecture_metadata(cfg),
+        crop=rig.crop if (rig := rig_for((height, width))) is not None else None,
     )
 
     out = Path(out_path)
@@ -277,7 +296,7 @@ def export_onnx(
             if not report.passed:
                 raise ExportError("ONNX Runtime disagrees with PyTorch:\n  " + "\n  ".join(report.lines()))
         if precision != "fp32":
-            _lower(tmp, info, precision, height, width, calibration, int8_symmetric, min_agreement)
+            _lower(tmp, info, precision, height, width, int8_frames, int8_symmetric, min_agreement)
         os.replace(tmp, out)
     finally:
         tmp.unlink(missing_ok=True)
@@ -285,7 +304,7 @@ def export_onnx(
 
 
 def _lower(path: Path, info: ModelInfo, precision: str, height: int, width: int,
-           calibration: str | Path | None, int8_symmetric: bool, min_agreement: float | None) -> None:
+           int8_frames: str | Path | None, int8_symmetric: bool, min_agreement: float | None) -> None:
     """Replace the verified FP32 file at ``path`` by its ``precision`` graph, metadata kept."""
     from dataclasses import replace
 
@@ -294,7 +313,7 @@ def _lower(path: Path, info: ModelInfo, precision: str, height: int, width: int,
     low = path.with_name(path.name + f".{precision}")
     try:
         lower_precision(path, low, precision, height=height, width=width,
-                        calibration_dir=Path(calibration) if calibration else None, int8_symmetric=int8_symmetric,
+                        int8_frames=Path(int8_frames) if int8_frames else None, int8_symmetric=int8_symmetric,
                         min_agreement=min_agreement)
         proto = onnx.load(str(low))
         del proto.metadata_props[:]
@@ -305,7 +324,7 @@ def _lower(path: Path, info: ModelInfo, precision: str, height: int, width: int,
 
 
 def _export_proto(model: OmniUnet, height: int, width: int, opset: int) -> onnx.ModelProto:
-    graph = SegmentationGraph(fix_input_size(model, height, width), height, width).eval()
+    graph = SegmentationGraph(model, height, width).eval()  # a view: ``model`` stays as it is
     image = torch.from_numpy(rule_input(height, width))
     modalities = torch.ones(len(contract.MODALITIES))
     try:
@@ -322,13 +341,4 @@ def _export_proto(model: OmniUnet, height: int, width: int, opset: int) -> onnx.
             )
     except Exception as exc:  # the exporter raises many unrelated types
         raise ExportError(f"torch.onnx.export failed: {type(exc).__name__}: {exc}") from exc
-    finally:
-        model.trunk.layers.apply(_unfix)
     return program.model_proto
-
-
-def _unfix(module: torch.nn.Module) -> None:
-    if hasattr(module, "fixed_bias"):
-        module.fixed_bias = None
-    if hasattr(module, "gather_forward"):
-        module.gather_forward = module.gather_inverse = None

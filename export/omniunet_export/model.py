@@ -23,6 +23,12 @@ merging concatenates in the order (0,0), (1,0), (0,1), (1,1); the decoder pads b
 
 All shape arithmetic is on Python ints from static shapes, so an export at a fixed input
 size has constant pads and reshapes and no ``Shape`` node.
+
+The model has one forward path, for every input size: PyTorch eager runs and the torch
+baseline of the export's verification both use it, and it keeps no state of an input size.
+The fixed-size rewrites of the export (a constant relative-position bias per block, the
+pad/roll/window partition and its inverse as two gathers) live in :mod:`wrapper`, which
+applies them to an export-time view of the model and leaves the model as it was.
 """
 
 from __future__ import annotations
@@ -93,30 +99,6 @@ def window_reverse(windows: torch.Tensor, window: tuple[int, int], b: int, h: in
     wh, ww = window
     x = windows.view(b, h // wh, w // ww, wh, ww, -1).permute(0, 1, 3, 2, 4, 5)  # B, nH, wh, nW, ww, C
     return x.reshape(b, h, w, -1)
-
-
-def window_gather_indices(h: int, w: int, window: tuple[int, int], shift: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-    """Pad + roll + :func:`window_partition` of an (h, w) token grid as one gather, and the
-    inverse (:func:`window_reverse` + roll back + crop) as another.
-
-    ``forward[k]`` is the token that window slot ``k`` (windows row-major, tokens row-major
-    inside a window) holds, as an index into the h*w tokens with one zero token appended at
-    index h*w for the padding. ``inverse[t]`` is the window slot of token ``t``. Both are
-    exact copies, so the result equals the published pad/roll/partition bit for bit.
-    """
-    wh, ww = window
-    hp, wp = -(-h // wh) * wh, -(-w // ww) * ww
-    nh, nw = hp // wh, wp // ww
-    # Window slot k -> its (row, col) on the rolled, padded grid.
-    wi, wj, a, b = np.meshgrid(np.arange(nh), np.arange(nw), np.arange(wh), np.arange(ww), indexing="ij")
-    rr, cc = (wi * wh + a).ravel(), (wj * ww + b).ravel()
-    # torch.roll(y, -s): rolled[i] = padded[(i + s) % n].
-    pr, pc = (rr + shift[0]) % hp, (cc + shift[1]) % wp
-    forward = np.where((pr < h) & (pc < w), pr * w + pc, h * w).astype(np.int64)
-    inverse = np.empty(h * w, dtype=np.int64)
-    real = forward < h * w
-    inverse[forward[real]] = np.nonzero(real)[0]
-    return forward, inverse
 
 
 @lru_cache(maxsize=64)
@@ -200,23 +182,24 @@ class WindowAttention(nn.Module):
         self.qkv = nn.Linear(dim, dim * 3, bias=True)
         self.proj = nn.Linear(dim, dim)
         nn.init.trunc_normal_(self.relative_position_bias_table, std=0.02)
-        # Set by OmniUnet.fix_input_size: the gathered bias, a constant of one input size.
-        self.register_buffer("fixed_bias", None, persistent=False)
 
     def relative_bias(self, n: int) -> torch.Tensor:
         """(heads, N, N) bias of an N-token window: the published ``index[:N, :N]`` slice."""
-        if self.fixed_bias is not None and self.fixed_bias.shape[-1] == n:
-            return self.fixed_bias
         idx = self.relative_position_index[:n, :n].reshape(-1)
         return self.relative_position_bias_table[idx].reshape(n, n, -1).permute(2, 0, 1)
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
         """(B*nW, N, C) windows -> same shape; ``mask`` is (nW, N, N) or None."""
+        return self.attend(x, self.relative_bias(x.shape[1]), mask)
+
+    def attend(self, x: torch.Tensor, bias: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+        """The attention of :meth:`forward` with the (heads, N, N) relative bias given (the
+        fixed-size export passes it as a constant, see :class:`wrapper.FixedSizeBlock`)."""
         bw, n, c = x.shape
         qkv = self.qkv(x).reshape(bw, n, 3, self.num_heads, c // self.num_heads).permute(2, 0, 3, 1, 4)
         q, k, v = qkv[0], qkv[1], qkv[2]  # B*nW, heads, N, hd
         attn = (q * self.scale) @ k.transpose(-2, -1)
-        attn = attn + self.relative_bias(n).unsqueeze(0)
+        attn = attn + bias.unsqueeze(0)
         if mask is not None:
             nw = mask.shape[0]
             attn = attn.view(bw // nw, nw, self.num_heads, n, n) + mask.unsqueeze(1).unsqueeze(0)
@@ -235,16 +218,11 @@ class SwinBlock(nn.Module):
         self.attn = WindowAttention(dim, num_heads, window)
         self.norm2 = nn.LayerNorm(dim, eps=LN_EPS)
         self.mlp = Mlp(dim, int(dim * mlp_ratio))
-        # Set by OmniUnet.fix_input_size: (forward, inverse) window gathers of one grid.
-        self.register_buffer("gather_forward", None, persistent=False)
-        self.register_buffer("gather_inverse", None, persistent=False)
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
         """(B, H, W, C) -> (B, H, W, C); ``mask`` is the layer's shift mask."""
         b, h, w, c = x.shape
         ws, ss = window_sizes((h, w), self.window, self.shift)
-        if self.gather_forward is not None and self.gather_inverse.numel() == h * w:
-            return self._forward_gathered(x, mask, ws, any(s > 0 for s in ss))
         shifted = any(s > 0 for s in ss)
         y = self.norm1(x)
         pad_b, pad_r = -h % ws[0], -w % ws[1]
@@ -259,18 +237,6 @@ class SwinBlock(nn.Module):
             y = torch.roll(y, shifts=(ss[0], ss[1]), dims=(1, 2))
         if pad_b or pad_r:
             y = y[:, :h, :w, :]
-        x = x + y
-        return x + self.mlp(self.norm2(x))
-
-    def _forward_gathered(self, x: torch.Tensor, mask: torch.Tensor | None, ws: tuple[int, int], shifted: bool) -> torch.Tensor:
-        """The same block with pad/roll/partition and their inverse as two gathers (see
-        :func:`window_gather_indices`): what the fixed-size export runs."""
-        b, h, w, c = x.shape
-        y = self.norm1(x).reshape(b, h * w, c)
-        y = torch.cat([y, y.new_zeros(b, 1, c)], dim=1)  # the padding token
-        y = y[:, self.gather_forward].reshape(-1, ws[0] * ws[1], c)
-        y = self.attn(y, mask if shifted else None)
-        y = y.reshape(b, -1, c)[:, self.gather_inverse].reshape(b, h, w, c)
         x = x + y
         return x + self.mlp(self.norm2(x))
 
@@ -307,17 +273,6 @@ class SwinStage(nn.Module):
         """Window, shift and padded grid (Hp, Wp) of this stage for an (h, w) token grid."""
         ws, ss = window_sizes((h, w), self.window, self.shift)
         return ws, ss, -(-h // ws[0]) * ws[0], -(-w // ws[1]) * ws[1]
-
-    def fix_grid(self, h: int, w: int) -> None:
-        """Precompute the per-block relative bias and window gathers for an (h, w) grid
-        (see fix_input_size)."""
-        with torch.no_grad():
-            for blk in self.blocks:
-                ws, ss = window_sizes((h, w), blk.window, blk.shift)
-                blk.attn.fixed_bias = None
-                blk.attn.fixed_bias = blk.attn.relative_bias(ws[0] * ws[1]).detach().clone()
-                fwd, inv = window_gather_indices(h, w, ws, ss)
-                blk.gather_forward, blk.gather_inverse = torch.from_numpy(fwd), torch.from_numpy(inv)
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         _, h, w, _ = x.shape
@@ -453,20 +408,6 @@ def token_grids(height: int, width: int, n_stages: int, patch: int = 4) -> list[
         grids.append((h, w))
         h, w = -(-h // 2), -(-w // 2)
     return grids
-
-
-def fix_input_size(model: OmniUnet, height: int, width: int) -> OmniUnet:
-    """Precompute the constants of one input size: each block's relative-position bias
-    gathered from its table, and its pad/roll/window partition as one gather and their
-    inverse as another (the shift masks are computed once per size already).
-
-    An export at a fixed size then stores a (heads, N, N) constant per block instead of the
-    784x784 int64 index and a gather. The values are the same; call it after loading
-    weights, and again after changing them.
-    """
-    for stage, (h, w) in zip(model.trunk.layers, token_grids(height, width, len(model.trunk.layers), model.cfg.patch_size)):
-        stage.fix_grid(h, w)
-    return model
 
 
 def count_parameters(model: nn.Module) -> int:

@@ -3,7 +3,8 @@
 * INT8: static quantisation in QDQ format, per-channel symmetric weights, uint8
   activations (or symmetric int8 ones with zero points 0, which TensorRT requires),
   covering MatMul/Gemm and Conv/ConvTranspose, calibrated
-  on representative frames: the synthetic scenes, or a user's labelled frames. Kept in FP32:
+  on representative frames: the synthetic scenes, or a user's labelled frames (the INT8
+  frame folder, ``omniunet-export --int8-frames DIR``). Kept in FP32:
   the last convolution (the logits), the bicubic head, LayerNorm, Softmax and Gelu (never
   quantised).
 * FP16: weights and arithmetic in FP16, for CUDA/TensorRT. Kept in FP32: LayerNorm, Softmax,
@@ -69,7 +70,7 @@ def synthetic_frames(seg, seeds: Iterable[int]) -> list[Frame]:
 def labelled_frames(seg, directory: Path, limit: int | None = None) -> list[Frame]:
     """Network inputs from a folder in the labelled BASEPROD layout (registered frames)."""
     from omniunet_edge.errors import InputError
-    from omniunet_edge.evaluate import LabelledSet
+    from omniunet_edge.frames import LabelledSet
 
     ds = LabelledSet(Path(directory))
     h, w = seg.size
@@ -184,12 +185,12 @@ def convert_fp16(fp32_path: Path, out_path: Path) -> Path:
 
 
 def lower_precision(fp32_path: Path, out_path: Path, precision: str, *, height: int, width: int,
-                    calibration_dir: Path | None = None, int8_symmetric: bool = False,
+                    int8_frames: Path | None = None, int8_symmetric: bool = False,
                     min_agreement: float | None = None) -> Agreement:
     """Write the ``precision`` ("int8" or "fp16") graph of a verified FP32 export and return
     its label agreement with the FP32 graph on held-out frames.
 
-    Calibration frames: the user's labelled frames (``calibration_dir``; the last quarter,
+    Calibration frames: the user's labelled frames (``int8_frames``, a folder; the last quarter,
     at least one, is held out), else eight synthetic scenes (four others are held out).
 
     Raises:
@@ -199,10 +200,10 @@ def lower_precision(fp32_path: Path, out_path: Path, precision: str, *, height: 
     if precision not in MIN_AGREEMENT:
         raise ExportError(f"precision must be fp32, int8 or fp16, got {precision!r}")
     seg = frame_source(fp32_path, height, width)
-    if calibration_dir is not None:
-        frames = labelled_frames(seg, calibration_dir)
+    if int8_frames is not None:
+        frames = labelled_frames(seg, int8_frames)
         if len(frames) < 2:
-            raise ExportError(f"{calibration_dir}: need at least 2 frames (calibration and held-out), found {len(frames)}")
+            raise ExportError(f"{int8_frames}: need at least 2 frames (calibration and held-out), found {len(frames)}")
         n_held = max(1, len(frames) // 4)
         calib, held = frames[:-n_held], frames[-n_held:]
     else:

@@ -1,10 +1,23 @@
 """Export-only graph around :class:`OmniUnet`: fixed input size, in-graph resize and argmax.
 
 Kept apart from the model (as segment-anything does) so the network stays the published
-one and the graph contract of :mod:`omniunet_edge.contract` is produced in one place.
+one, with its one forward path, and the graph contract of :mod:`omniunet_edge.contract` is
+produced in one place:
+
+* :func:`fixed_size_view`: an export-time view of the model for one input size. It shares
+  the model's parameters and buffers (nothing is copied) and replaces every block by a
+  :class:`FixedSizeBlock`, which holds the block's relative-position bias as a (heads, N, N)
+  constant instead of the 784x784 int64 index and a gather, and runs the pad/roll/window
+  partition and its inverse as two gathers (:func:`window_gather_indices`). The values are
+  the model's bit for bit. The model itself is left as it was, so nothing is undone after
+  an export; the view reads the weights when it is built.
+* :class:`SegmentationGraph`: that view, then the bicubic resize, argmax and confidence.
 """
 
 from __future__ import annotations
+
+import copy
+import itertools
 
 import numpy as np
 import torch
@@ -13,15 +26,88 @@ from torch import nn
 
 from omniunet_edge.contract import OUTPUT_STRIDE
 
-from .model import OmniUnet
+from .model import OmniUnet, SwinBlock, token_grids, window_sizes
+
+
+def window_gather_indices(h: int, w: int, window: tuple[int, int], shift: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Pad + roll + :func:`~model.window_partition` of an (h, w) token grid as one gather,
+    and the inverse (:func:`~model.window_reverse` + roll back + crop) as another.
+
+    ``forward[k]`` is the token that window slot ``k`` (windows row-major, tokens row-major
+    inside a window) holds, as an index into the h*w tokens with one zero token appended at
+    index h*w for the padding. ``inverse[t]`` is the window slot of token ``t``. Both are
+    exact copies, so the result equals the published pad/roll/partition bit for bit.
+    """
+    wh, ww = window
+    hp, wp = -(-h // wh) * wh, -(-w // ww) * ww
+    nh, nw = hp // wh, wp // ww
+    # Window slot k -> its (row, col) on the rolled, padded grid.
+    wi, wj, a, b = np.meshgrid(np.arange(nh), np.arange(nw), np.arange(wh), np.arange(ww), indexing="ij")
+    rr, cc = (wi * wh + a).ravel(), (wj * ww + b).ravel()
+    # torch.roll(y, -s): rolled[i] = padded[(i + s) % n].
+    pr, pc = (rr + shift[0]) % hp, (cc + shift[1]) % wp
+    forward = np.where((pr < h) & (pc < w), pr * w + pc, h * w).astype(np.int64)
+    inverse = np.empty(h * w, dtype=np.int64)
+    real = forward < h * w
+    inverse[forward[real]] = np.nonzero(real)[0]
+    return forward, inverse
+
+
+class FixedSizeBlock(nn.Module):
+    """A :class:`~model.SwinBlock` at one (h, w) token grid, as the fixed-size export runs it:
+    the relative-position bias is a constant and pad/roll/partition and their inverse are two
+    gathers. Holds the block's own sub-modules under their names, so the graph's weights keep
+    the model's names."""
+
+    def __init__(self, block: SwinBlock, h: int, w: int) -> None:
+        super().__init__()
+        self.norm1, self.attn, self.norm2, self.mlp = block.norm1, block.attn, block.norm2, block.mlp
+        self.grid = (h, w)
+        ws, ss = window_sizes((h, w), block.window, block.shift)
+        self.tokens = ws[0] * ws[1]
+        self.shifted = any(s > 0 for s in ss)
+        with torch.no_grad():
+            bias = block.attn.relative_bias(self.tokens).detach().clone()
+        fwd, inv = window_gather_indices(h, w, ws, ss)
+        self.register_buffer("gather_forward", torch.from_numpy(fwd), persistent=False)
+        self.register_buffer("gather_inverse", torch.from_numpy(inv), persistent=False)
+        self.register_buffer("fixed_bias", bias, persistent=False)
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+        """(B, h, w, C) -> (B, h, w, C), as :meth:`SwinBlock.forward <model.SwinBlock.forward>`."""
+        b, h, w, c = x.shape
+        if (h, w) != self.grid:
+            raise ValueError(f"block fixed to a {self.grid[0]}x{self.grid[1]} token grid got {h}x{w}")
+        y = self.norm1(x).reshape(b, h * w, c)
+        y = torch.cat([y, y.new_zeros(b, 1, c)], dim=1)  # the padding token
+        y = y[:, self.gather_forward].reshape(-1, self.tokens, c)
+        y = self.attn.attend(y, self.fixed_bias, mask if self.shifted else None)
+        y = y.reshape(b, -1, c)[:, self.gather_inverse].reshape(b, h, w, c)
+        x = x + y
+        return x + self.mlp(self.norm2(x))
+
+
+def fixed_size_view(model: OmniUnet, height: int, width: int) -> OmniUnet:
+    """An export-time view of ``model`` for (height, width) inputs: a copy of its module tree
+    that shares its parameters and buffers, every block replaced by a :class:`FixedSizeBlock`
+    of its stage's token grid. ``model`` is not changed; the view's constants (the biases) are
+    those of the weights at the time of the call."""
+    shared = {id(t): t for t in itertools.chain(model.parameters(), model.buffers())}
+    view = copy.deepcopy(model, shared)
+    grids = token_grids(height, width, len(view.trunk.layers), view.cfg.patch_size)
+    for stage, (h, w) in zip(view.trunk.layers, grids):
+        for i, block in enumerate(stage.blocks):
+            stage.blocks[i] = FixedSizeBlock(block, h, w)
+    return view
 
 
 class SegmentationGraph(nn.Module):
-    """(image, modalities) -> (logits, labels, confidence), as the contract states."""
+    """(image, modalities) -> (logits, labels, confidence), as the contract states, at one
+    input size; runs :func:`fixed_size_view` of ``model`` (``model`` is not changed)."""
 
     def __init__(self, model: OmniUnet, height: int, width: int) -> None:
         super().__init__()
-        self.model = model
+        self.model = fixed_size_view(model, height, width)
         self.height = height
         self.width = width
 

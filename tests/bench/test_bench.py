@@ -16,6 +16,7 @@ from omniunet_bench import bench, cli, table
 from omniunet_bench.flops import count_graph, roofline
 from omniunet_bench.host import Host, check_host, detect_host
 from omniunet_bench.profiles import BenchError, Mode, load_profile
+from omniunet_bench.records import BenchRecord, Ratio
 from omniunet_bench.stats import pair_ratio, summarize
 
 
@@ -157,18 +158,24 @@ def test_record_schema_table_and_format(tiny_720_onnx, tmp_path, monkeypatch):
     host = Host("test CPU", 2)
     opts = bench.Options(model=tiny_720_onnx, iterations=2, warmup=1, baseline="torch", pipeline=True, settle_s=0.0)
     rec = bench.run_benchmark(load_profile("cpu"), host, opts, ["--device", "cpu"])
+    assert isinstance(rec, BenchRecord)
     keys = {"schema", "created", "command", "versions", "host", "on_profile_hardware", "profile", "model", "providers",
             "node_assignment", "protocol", "setup", "ours", "baseline", "control", "pipeline", "ratios", "memory", "projection"}
-    assert set(rec) == keys and rec["schema"] == "omniunet-bench/1"
-    assert rec["ours"]["n"] == 2 and rec["baseline"]["n"] == 2 and rec["pipeline"]["total"]["n"] == 2
-    assert set(rec["pipeline"]["stages"]) == {"register", "normalise", "infer", "postprocess", "total"}
-    assert rec["pipeline"]["stages"]["register"]["n"] == 2
-    assert set(rec["ratios"]) == {"ours_over_baseline_median_pair", "pipeline_over_bare_median_pair"}
-    assert rec["providers"] == ["CPUExecutionProvider"] and rec["protocol"]["interleaved"] == ["ours", "baseline", "pipeline"]
-    assert rec["memory"]["ours_peak_rss_mb"] > 0 and rec["memory"]["baseline_peak_rss_mb"] > 0
-    assert rec["projection"]["kind"].startswith("projection") and rec["projection"]["gflop"] > 0
-    assert rec["model"]["untrained"] is True
-    json.loads(json.dumps(rec))
+    d = rec.to_dict()
+    assert set(d) == keys and rec.schema == "omniunet-bench/1" and d["schema"] == "omniunet-bench/1"
+    assert rec.ours.n == 2 and rec.baseline.stats.n == 2 and rec.pipeline.total.n == 2
+    assert set(rec.pipeline.stages) == {"register", "normalise", "infer", "postprocess", "total"}
+    assert rec.pipeline.stages["register"].n == 2
+    assert set(d["ratios"]) == {"ours_over_baseline_median_pair", "pipeline_over_bare_median_pair"}
+    assert set(rec.ratios) == {Ratio.OURS_OVER_BASELINE, Ratio.PIPELINE_OVER_BARE}
+    assert rec.providers == ("CPUExecutionProvider",) and rec.protocol.interleaved == ("ours", "baseline", "pipeline")
+    assert d["providers"] == ["CPUExecutionProvider"]
+    assert d["protocol"]["interleaved"] == ["ours", "baseline", "pipeline"]
+    assert rec.memory.ours_peak_rss_mb > 0 and rec.memory.baseline.peak_rss_mb > 0
+    assert rec.projection.kind.startswith("projection") and rec.projection.gflop > 0
+    assert rec.model.untrained is True
+    assert json.loads(json.dumps(d)) == d
+    assert BenchRecord.from_json(rec.to_json()) == rec
     text = bench.format_table(rec)
     assert "baseline: torch eager fp32, cpu (here)" in text and "roofline PROJECTION (not a measurement)" in text
     assert "ours / baseline (median of per-pair ratios)" in text
@@ -183,7 +190,8 @@ def test_record_schema_table_and_format(tiny_720_onnx, tmp_path, monkeypatch):
     table.update_readme(readme, results)
     out = readme.read_text()
     assert "old" not in out and path.name in out and out.startswith("x\n") and out.endswith("y\n")
-    assert f"| {rec['ours']['mean_ms']:.1f} |" in out
+    assert f"| {rec.ours.mean_ms:.1f} |" in out
+    assert path.read_text() == rec.to_json()
 
 
 def test_cli_refuses_orin_here_and_fp16_on_fp32(tiny_720_onnx, capsys):

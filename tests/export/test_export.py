@@ -77,7 +77,7 @@ def test_metadata_round_trip(reference_onnx, reference_state_dict):
     assert info.opset == contract.DEFAULT_OPSET
     assert "omniunet-export" in info.exporter and "torch" in info.exporter
     assert info.normalisation == contract.Normalisation()
-    assert info.crop == (200, 1100)
+    assert info.crop is None  # no built-in rig crops frames to 128x160 (it used to claim MaRTA's 900 columns)
     assert info.precision == "fp32"
     assert exporter.config_from_metadata(info) == reference_model_config()
     assert model.producer_name == contract.PRODUCER_NAME
@@ -166,9 +166,76 @@ def test_cli_help_without_torch():
     code = "import sys; sys.modules['torch'] = None; from omniunet_export import cli; cli.main(['--help'])"
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
-    assert "--untrained" in proc.stdout
+    assert "--untrained" in proc.stdout and "--int8-frames" in proc.stdout
 
 
 def test_checkpoint_error_is_typed_through_export(tmp_path):
     with pytest.raises(CheckpointError):
         export_onnx({"x": torch.zeros(1)}, tmp_path / "m.onnx")
+
+
+def test_export_leaves_the_model_unchanged(tmp_path, small_config, small_state_dict, monkeypatch):
+    """The fixed-size rewrites go to an export-time view: the model export_onnx worked on
+    has no extra buffers or modules afterwards, the same state_dict, and still runs (the
+    same computation, bit for bit) at another input size."""
+    from omniunet_export.model import OmniUnet
+
+    seen = []
+    real = exporter._export_proto
+    monkeypatch.setattr(exporter, "_export_proto", lambda model, *a: seen.append(model) or real(model, *a))
+    export_onnx(small_state_dict, tmp_path / "m.onnx", height=64, width=96)
+    (model,) = seen
+    fresh = OmniUnet(small_config).eval()
+    fresh.load_state_dict(small_state_dict)
+    x = torch.from_numpy(np.random.default_rng(2).random((1, 5, 72, 104), dtype=np.float32))
+    # Also after a second export of the same object, at another size.
+    for _ in range(2):
+        assert [n for n, _ in model.named_buffers()] == [n for n, _ in fresh.named_buffers()]
+        assert [(n, type(m)) for n, m in model.named_modules()] == [(n, type(m)) for n, m in fresh.named_modules()]
+        assert not any(hasattr(m, a) for m in model.modules() for a in ("fixed_bias", "gather_forward"))
+        sd = model.state_dict()
+        assert list(sd) == list(small_state_dict)
+        assert all(torch.equal(sd[k], v) for k, v in small_state_dict.items())
+        assert not model.training
+        assert torch.equal(model(x, torch.ones(3)), fresh(x, torch.ones(3)))
+        real(model, 72, 104, contract.DEFAULT_OPSET)
+
+
+def test_cli_int8_frames_and_deprecated_calibration_alias(tmp_path, capsys):
+    new = cli.build_parser().parse_args(["--untrained", "--int8-frames", str(tmp_path)])
+    assert capsys.readouterr().err == ""
+    old = cli.build_parser().parse_args(["--untrained", "--calibration", str(tmp_path), "--calibration", str(tmp_path)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert vars(old) == vars(new) and new.int8_frames == tmp_path
+    assert len(err) == 1 and "--calibration is deprecated" in err[0] and "--int8-frames" in err[0]
+    assert "deprecated alias of --int8-frames" in " ".join(cli.build_parser().format_help().split())
+
+
+def test_cli_passes_int8_frames_to_the_export(tmp_path, capsys, monkeypatch):
+    calls = []
+
+    def fake_export(checkpoint, out, **kwargs):
+        calls.append(kwargs)
+        out.write_bytes(b"")
+        return out
+
+    monkeypatch.setattr(exporter, "export_onnx", fake_export)
+    for flag in ("--int8-frames", "--calibration"):
+        args = ["--untrained", "--precision", "int8", flag, str(tmp_path), "-o", str(tmp_path / "q.onnx")]
+        assert cli.main(args) == 0
+    assert [c["int8_frames"] for c in calls] == [tmp_path, tmp_path]
+    assert "calibration" not in calls[0]
+    assert capsys.readouterr().err.count("deprecated") == 1
+
+
+def test_export_onnx_calibration_keyword_is_a_deprecated_alias(tmp_path, small_state_dict, monkeypatch):
+    lowered = []
+    monkeypatch.setattr(exporter, "_lower", lambda path, info, precision, h, w, frames, *a: lowered.append(frames))
+    with pytest.warns(DeprecationWarning, match="int8_frames"):
+        export_onnx(small_state_dict, tmp_path / "m.onnx", height=64, width=64, precision="int8", verify=False,
+                    calibration=tmp_path)
+    export_onnx(small_state_dict, tmp_path / "m.onnx", height=64, width=64, precision="int8", verify=False,
+                int8_frames=tmp_path)
+    assert lowered == [tmp_path, tmp_path]
+    with pytest.warns(DeprecationWarning), pytest.raises(TypeError, match="not both"):
+        export_onnx(small_state_dict, tmp_path / "m.onnx", int8_frames=tmp_path, calibration=tmp_path)

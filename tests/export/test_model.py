@@ -128,17 +128,41 @@ def test_single_modality_paths_equal_published(reference_model):
 
 @pytest.mark.parametrize("size", [(72, 104), (128, 160), (100, 76)])
 def test_fixed_size_window_gathers_are_bit_exact(small_config, small_state_dict, torch, size):
-    """fix_input_size replaces pad/roll/partition (and the inverse) by gathers: the logits
-    are equal bit for bit, shifted and plain blocks, padded grids included."""
-    from omniunet_export.exporter import _unfix
-    from omniunet_export.model import OmniUnet, fix_input_size
+    """The export's fixed-size view replaces pad/roll/partition (and the inverse) by gathers
+    and the relative bias by a constant: the logits are equal bit for bit, shifted and plain
+    blocks, padded grids included."""
+    from omniunet_export.model import OmniUnet
+    from omniunet_export.wrapper import FixedSizeBlock, fixed_size_view
 
     m = OmniUnet(small_config).eval()
     m.load_state_dict(small_state_dict)
     x = torch.from_numpy(np.random.default_rng(1).random((1, 5, *size), dtype=np.float32))
     plain = m(x)
-    fix_input_size(m, *size)
-    assert all(blk.gather_forward is not None for st in m.trunk.layers for blk in st.blocks)
-    gathered = m(x)
-    m.trunk.layers.apply(_unfix)
+    view = fixed_size_view(m, *size)
+    blocks = [blk for st in view.trunk.layers for blk in st.blocks]
+    assert blocks and all(isinstance(blk, FixedSizeBlock) and blk.gather_forward is not None for blk in blocks)
+    assert any(blk.shifted for blk in blocks) and any(blk.gather_forward.numel() > blk.gather_inverse.numel()
+                                                      for blk in blocks)  # shifted and padded grids occur
+    gathered = view(x)
     assert torch.equal(plain, gathered)
+    # The view shares the weights and leaves the model's blocks alone.
+    assert view.trunk.layers[0].blocks[0].attn.qkv.weight is m.trunk.layers[0].blocks[0].attn.qkv.weight
+    assert not any(isinstance(mod, FixedSizeBlock) for mod in m.modules())
+    assert torch.equal(m(x), plain)
+
+
+def test_window_gather_indices_invert_each_other():
+    from omniunet_export.wrapper import window_gather_indices
+
+    fwd, inv = window_gather_indices(6, 10, (6, 7), (0, 3))  # W padded 10 -> 14, shifted by 3
+    assert fwd.shape == (6 * 14,) and inv.shape == (60,)
+    assert np.array_equal(fwd[inv], np.arange(60))  # every token comes back from its slot
+    assert np.count_nonzero(fwd == 60) == 6 * 4  # the padding slots read the zero token
+
+
+def test_fixed_size_block_refuses_another_grid(small_model, torch):
+    from omniunet_export.wrapper import fixed_size_view
+
+    view = fixed_size_view(small_model, 72, 104)
+    with pytest.raises(ValueError, match="fixed to a 18x26 token grid got 16x16"):
+        view(torch.zeros(1, 5, 64, 64))

@@ -87,7 +87,7 @@ def test_agreement_gate(tmp_path, small_onnx, monkeypatch):
 
 
 def test_int8_calibrated_on_a_users_frames(tmp_path, small_onnx, capsys):
-    """--calibration DIR: frames in the labelled BASEPROD layout calibrate INT8; the last
+    """--int8-frames DIR: frames in the labelled BASEPROD layout calibrate INT8; the last
     quarter is held out for the agreement."""
     import cv2
 
@@ -105,15 +105,15 @@ def test_int8_calibrated_on_a_users_frames(tmp_path, small_onnx, capsys):
         np.savetxt(tmp_path / "depths" / f"{k}d.csv", reg.crop(depth), delimiter=",", fmt="%.2f")
         np.savetxt(tmp_path / "thermals" / f"{k}t.csv", reg.register(s.thermal, depth), delimiter=",", fmt="%.2f")
     agreement = precision.lower_precision(small_onnx, tmp_path / "q.onnx", "int8", height=SMALL_SIZE[0],
-                                          width=SMALL_SIZE[1], calibration_dir=tmp_path, min_agreement=0.8)
+                                          width=SMALL_SIZE[1], int8_frames=tmp_path, min_agreement=0.8)
     assert len(agreement.per_frame) == 1 and agreement.mean >= 0.8
     (tmp_path / "one").mkdir()
     (tmp_path / "one" / "imgs").mkdir()
     cv2.imwrite(str(tmp_path / "one" / "imgs" / "0.png"), np.zeros((*SMALL_SIZE, 3), np.uint8))
     with pytest.raises(ExportError, match="need at least 2 frames"):
         precision.lower_precision(small_onnx, tmp_path / "q.onnx", "int8", height=SMALL_SIZE[0], width=SMALL_SIZE[1],
-                                  calibration_dir=tmp_path / "one")
+                                  int8_frames=tmp_path / "one")
     cv2.imwrite(str(tmp_path / "one" / "imgs" / "1.png"), np.zeros((10, 10, 3), np.uint8))
     with pytest.raises(ExportError, match="calibration image 1 is 10x10"):
         precision.lower_precision(small_onnx, tmp_path / "q.onnx", "int8", height=SMALL_SIZE[0], width=SMALL_SIZE[1],
-                                  calibration_dir=tmp_path / "one")
+                                  int8_frames=tmp_path / "one")

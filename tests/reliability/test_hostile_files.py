@@ -3,6 +3,8 @@ reason, never a crash or a hang."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import json
 import os
 import subprocess
@@ -87,6 +89,24 @@ def test_size_does_not_match_calibration(small_onnx):
             match="72x104 but the calibration crops frames to 720x900")
 
 
+def test_crop_does_not_match_calibration(small_onnx):
+    """Same size, another crop: the model was exported for another rig; both crops named."""
+    other = dataclasses.replace(SMALL_CALIBRATION, crop=(0, 104))
+    msg = refused(ModelError, Segmenter, small_onnx, device="cpu", calibration=other, match="registration crop")
+    assert "[28, 132]" in msg and "[0, 104]" in msg
+
+
+def test_metadata_crop_of_another_width(tmp_path, small_proto):
+    onnx.save(with_meta(small_proto, **{contract.KEY_REGISTRATION_CROP: '{"columns": [200, 1100]}'}), tmp_path / "c.onnx")
+    refused(ModelError, Segmenter, tmp_path / "c.onnx", device="cpu", match="does not keep 104 columns")
+
+
+def test_no_recorded_crop_accepts_any_rig_of_the_size(tmp_path, small_proto):
+    onnx.save(with_meta(small_proto, **{contract.KEY_REGISTRATION_CROP: '{"columns": null}'}), tmp_path / "n.onnx")
+    other = dataclasses.replace(SMALL_CALIBRATION, crop=(0, 104))
+    assert Segmenter(tmp_path / "n.onnx", device="cpu", calibration=other).calibration.crop == (0, 104)
+
+
 @pytest.mark.parametrize("key", contract.REQUIRED_KEYS)
 def test_missing_metadata_key(tmp_path, small_proto, key):
     onnx.save(with_meta(small_proto, **{key: None}), tmp_path / "m.onnx")
@@ -106,7 +126,8 @@ GARBLED = {
                                  ' "per_image_minmax": true}',
                                  '{"rgb_scale": 255, "depth_clamp_m": [0, NaN], "thermal_clamp_c": [0, 50],'
                                  ' "per_image_minmax": true}'],
-    contract.KEY_REGISTRATION_CROP: ["[200, 1100]", '{"columns": [1]}', "{}"],
+    contract.KEY_REGISTRATION_CROP: ["[200, 1100]", '{"columns": [1]}', "{}", '{"columns": [true, 105]}',
+                                     '{"columns": ["28", "132"]}', '{"columns": [28.9, 132.2]}'],
     contract.KEY_UNTRAINED: ["maybe", ""],
     contract.KEY_PRECISION: ["int4"],
 }
@@ -120,7 +141,8 @@ def test_garbled_metadata(tmp_path, small_proto, key, value):
 
 
 def test_metadata_lies_about_the_graph(tmp_path, small_proto):
-    onnx.save(with_meta(small_proto, **{contract.KEY_INPUT_SIZE: "[720, 900]"}), tmp_path / "lie.onnx")
+    lie = {contract.KEY_INPUT_SIZE: "[720, 900]", contract.KEY_REGISTRATION_CROP: '{"columns": [200, 1100]}'}
+    onnx.save(with_meta(small_proto, **lie), tmp_path / "lie.onnx")
     refused(ModelError, Segmenter, tmp_path / "lie.onnx", device="cpu", match="signature")
 
 

@@ -26,6 +26,46 @@ def test_import_without_torch():
     assert proc.stdout.strip() == "ok"
 
 
+def test_public_api_without_torch():
+    """The rover's import line: the whole runtime and every wing, with torch unimportable."""
+    code = ("import sys; sys.modules['torch'] = None\n"
+            "from omniunet_edge import Segmenter, Segmentation, Calibration, OmniUnetError, MARTA\n"
+            "import omniunet_edge, omniunet_edge.eval.report, omniunet_edge.eval.figure, omniunet_edge.serve.server\n"
+            "import omniunet_edge.serve.client, omniunet_edge.ros.messages, omniunet_edge.cli.segment\n"
+            "import omniunet_edge.cli.eval, omniunet_edge.cli.serve\n"
+            "assert set(omniunet_edge.__all__) >= {'Segmenter', 'Segmentation', 'Calibration', 'OmniUnetError'}\n"
+            "assert 'torch' not in [m for m in sys.modules if sys.modules[m] is not None]\n"
+            "print(Segmenter.__module__, Segmentation.__module__, MARTA.output_size)")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == "omniunet_edge.segmenter omniunet_edge.result (720, 900)"
+
+
+def test_core_never_imports_a_wing():
+    """The core modules (the top level of omniunet_edge) import no wing, so the rover needs none."""
+    import ast
+    from pathlib import Path
+
+    import omniunet_edge
+
+    root = Path(omniunet_edge.__file__).parent
+    wings = {"eval", "serve", "ros", "cli"}
+    for path in root.glob("*.py"):
+        tree = ast.parse(path.read_text())
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom) and node.level == 1 and node.module:
+                assert node.module.split(".")[0] not in wings, f"{path.name} imports .{node.module}"
+            if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("omniunet_edge."):
+                assert node.module.split(".")[1] not in wings, f"{path.name} imports {node.module}"
+
+
+def test_metadata_crop_must_keep_the_model_width():
+    assert _info(crop=(200, 1100)).to_metadata()[contract.KEY_REGISTRATION_CROP] == '{"columns": [200, 1100]}'
+    assert ModelInfo.from_metadata(_info(crop=None).to_metadata()).crop is None
+    with pytest.raises(ModelError, match="does not keep 900 columns"):
+        _info(crop=(0, 104)).validate()
+
+
 def test_logits_shape_rounds_up():
     assert contract.logits_shape(720, 900, 8) == (1, 8, 180, 225)
     assert contract.logits_shape(360, 450, 8) == (1, 8, 90, 113)

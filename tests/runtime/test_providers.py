@@ -71,7 +71,7 @@ def test_tensorrt_overrides_and_bad_values(tmp_path):
 
 
 def test_default_cache_dir_is_per_user(monkeypatch, tmp_path):
-    from omniunet_edge.providers import default_cache_dir
+    from omniunet_edge.cache import default_cache_dir
 
     monkeypatch.delenv("OMNIUNET_CACHE", raising=False)
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))

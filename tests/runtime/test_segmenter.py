@@ -220,6 +220,8 @@ def test_foreign_model_and_wrong_contract(tmp_path, small_onnx):
             p.value = "1"
         if p.key == contract.KEY_INPUT_SIZE:
             p.value = "[720, 900]"
+        if p.key == contract.KEY_REGISTRATION_CROP:
+            p.value = '{"columns": [200, 1100]}'  # consistent metadata; only the graph disagrees
     onnx.save(m, tmp_path / "lying.onnx")
     with pytest.raises(ModelError, match="signature"):
         Segmenter(tmp_path / "lying.onnx")

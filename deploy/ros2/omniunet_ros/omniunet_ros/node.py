@@ -1,7 +1,7 @@
 """``omniunet_node``: RealSense colour + aligned depth + Optris thermal in, terrain maps out.
 
 A thin rclpy shell in the style of Isaac ROS segmentation: every message field is handled
-by ``omniunet_edge.ros_messages`` (tested without ROS); this file only wires topics,
+by ``omniunet_edge.ros.messages`` (tested without ROS); this file only wires topics,
 parameters and the synchroniser. It keeps one ``Segmenter`` warm for its lifetime.
 
 Subscribes (remap as needed):
@@ -26,7 +26,11 @@ from sensor_msgs.msg import Image
 
 from omniunet_edge.calibration import Calibration
 from omniunet_edge.errors import OmniUnetError
-from omniunet_edge.ros_messages import (
+from omniunet_edge.registration import REALSENSE_DEPTH_SCALE
+from omniunet_edge.ros.messages import (
+    INPUT_TOPICS,
+    OPTRIS_16BIT,
+    OUTPUT_TOPICS,
     colour_frame,
     depth_frame,
     diagnostic,
@@ -37,15 +41,14 @@ from omniunet_edge.ros_messages import (
 )
 from omniunet_edge.segmenter import Segmenter
 
-OUTPUTS = ("raw_segmentation_mask", "colored_segmentation_mask", "cost_map", "confidence")
-
 
 class OmniUnetNode(Node):
     def __init__(self) -> None:
         super().__init__("omniunet")
         p = {name: self.declare_parameter(name, default).value for name, default in (
             ("model", ""), ("device", "auto"), ("calibration_file", ""), ("deadline_ms", 0.0),
-            ("depth_scale", 0.001), ("thermal_scale", 0.1), ("thermal_offset", -100.0),
+            ("depth_scale", REALSENSE_DEPTH_SCALE), ("thermal_scale", OPTRIS_16BIT[0]),
+            ("thermal_offset", OPTRIS_16BIT[1]),
             ("slop_s", 0.05), ("queue_size", 5), ("thermal_timeout_s", 1.0), ("void_cost", -1.0),
         )}
         if not p["model"]:
@@ -59,11 +62,12 @@ class OmniUnetNode(Node):
         self.void_cost = None if p["void_cost"] < 0 else p["void_cost"]
         self.thermal_timeout = p["thermal_timeout_s"]
         self.last_triple: float | None = None
-        self.pubs = {t: self.create_publisher(Image, t, 2) for t in OUTPUTS}
+        self.pubs = {t: self.create_publisher(Image, t, 2) for t in OUTPUT_TOPICS}
         self.diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        colour = message_filters.Subscriber(self, Image, "image", qos_profile=qos_profile_sensor_data)
-        depth = message_filters.Subscriber(self, Image, "depth", qos_profile=qos_profile_sensor_data)
-        thermal = message_filters.Subscriber(self, Image, "thermal", qos_profile=qos_profile_sensor_data)
+        colour, depth, thermal = (
+            message_filters.Subscriber(self, Image, INPUT_TOPICS[m], qos_profile=qos_profile_sensor_data)
+            for m in ("rgb", "depth", "thermal")
+        )
         q, slop = p["queue_size"], p["slop_s"]
         self.sync3 = message_filters.ApproximateTimeSynchronizer([colour, depth, thermal], q, slop)
         self.sync3.registerCallback(self.on_triple)

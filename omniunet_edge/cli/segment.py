@@ -1,4 +1,4 @@
-"""``omniunet-segment``: frames in, coloured terrain map out. Thin over :class:`Segmenter`.
+"""``omniunet-segment``: frames in, coloured terrain map out. Thin over :class:`~omniunet_edge.Segmenter`.
 
 With no frames it runs on the built-in synthetic sample; with no model it uses a cached
 untrained export, made through ``omniunet-export`` when the export extra is installed.
@@ -15,42 +15,18 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .contract import DEFAULT_HEIGHT, DEFAULT_WIDTH
-from .errors import InputError, ModelError, OmniUnetError
-from .frames import read_frame
-from .providers import default_cache_dir
+from ..cache import ensure_untrained_model
+from ..errors import InputError, ModelError, OmniUnetError
+from ..frames import read_frame
+from .common import add_calibration, add_device, setup_logging
 
 log = logging.getLogger("omniunet_edge")
 
 
-def untrained_model_path(height: int = DEFAULT_HEIGHT, width: int = DEFAULT_WIDTH) -> Path:
-    return default_cache_dir() / "models" / f"omniunet_untrained_{height}x{width}.onnx"
-
-
-def ensure_untrained_model(height: int = DEFAULT_HEIGHT, width: int = DEFAULT_WIDTH) -> Path:
-    """The cached untrained export, made on first use through the exporter.
-
-    Raises:
-        ModelError: not cached and the export extra (torch) is not installed.
-    """
-    path = untrained_model_path(height, width)
-    if path.is_file():
-        return path
-    try:
-        from omniunet_export.exporter import export_onnx  # torch: only when needed
-    except ImportError as exc:
-        raise ModelError(
-            f"no --model given and no cached untrained model at {path}; making one needs the export"
-            f" extra: pip install 'omniunet-edge[export]' ({exc})"
-        ) from None
-    log.warning("no --model: exporting the UNTRAINED published architecture to %s (once; ~1 min)", path)
-    return export_onnx(None, path, height=height, width=width, untrained=True)
-
-
 def write_figure(seg, result, frames, registered: bool, mask: Path | None, out: Path) -> Path:
-    """The side-by-side figure of one segmented frame (see :mod:`figure`)."""
-    from .figure import side_by_side
-    from .frames import read_mask
+    """The side-by-side figure of one segmented frame (see :mod:`omniunet_edge.eval.figure`)."""
+    from ..eval.figure import side_by_side
+    from ..frames import read_mask
 
     gt = read_mask(mask, seg.info.classes) if mask else None
     if gt is not None and gt.shape != result.labels.shape:
@@ -72,8 +48,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--depth", type=Path, help="depth: CSV/NPY metres, or 16-bit PNG (x --depth-scale)")
     p.add_argument("--thermal", type=Path, help="thermal: CSV/NPY Celsius")
     p.add_argument("--registered", action="store_true", help="frames are already registered and cropped (BASEPROD layout)")
-    p.add_argument("--device", default="auto", choices=("auto", "tensorrt", "cuda", "cpu"))
-    p.add_argument("--calibration", type=Path, help="calibration JSON (default: the MaRTA rig)")
+    add_device(p)
+    add_calibration(p)
     p.add_argument("--depth-scale", type=float, default=0.001, help="metres per unit of uint16 depth (default %(default)s)")
     p.add_argument("-o", "--output", type=Path, default=Path("terrain.png"), help="output image (default %(default)s)")
     p.add_argument("--overlay", action="store_true", help="write the map blended over the RGB frame")
@@ -85,13 +61,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    handler = logging.StreamHandler(sys.stderr)
-    handler.setFormatter(logging.Formatter("%(levelname)s: %(message)s"))
-    for name in ("omniunet_edge", "omniunet_export"):
-        logging.getLogger(name).addHandler(handler)
-        logging.getLogger(name).setLevel(logging.INFO)
-    from .calibration import Calibration
-    from .segmenter import Segmenter
+    setup_logging(logging.INFO)
+    from ..calibration import Calibration
+    from ..segmenter import Segmenter
 
     try:
         calibration = Calibration.load(args.calibration) if args.calibration else None
@@ -99,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
         seg = Segmenter(model, device=args.device, calibration=calibration, depth_scale=args.depth_scale)
         source = "files"
         if args.rgb is None and args.depth is None and args.thermal is None:
-            from .sample import SYNTHETIC_NOTE, synthetic_scene
+            from ..sample import SYNTHETIC_NOTE, synthetic_scene
 
             if seg.calibration is None:
                 raise ModelError("the synthetic sample needs a calibration matching the model (--calibration)")

@@ -1,4 +1,4 @@
-"""``omniunet-serve``: keep one Segmenter warm behind a Unix socket (see :mod:`service`).
+"""``omniunet-serve``: keep one Segmenter warm behind a Unix socket (see :mod:`omniunet_edge.serve`).
 ``--prebuild`` only loads the model and runs it once, so a TensorRT engine is built into
 the cache ($OMNIUNET_CACHE) before the rover needs its first frame."""
 
@@ -11,15 +11,16 @@ import sys
 import threading
 from pathlib import Path
 
-from .errors import OmniUnetError
+from ..errors import OmniUnetError
+from .common import add_calibration, add_device, setup_logging
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="omniunet-serve", description=__doc__.split("\n\n")[0].strip("`"))
     p.add_argument("--model", type=Path, required=True, help="exported .onnx")
     p.add_argument("--socket", type=Path, default=Path("/run/omniunet/omniunet.sock"), help="default %(default)s")
-    p.add_argument("--device", default="auto", choices=("auto", "tensorrt", "cuda", "cpu"))
-    p.add_argument("--calibration", type=Path, help="calibration JSON (default: the MaRTA rig)")
+    add_device(p)
+    add_calibration(p)
     p.add_argument("--deadline-ms", type=float, help="default per-frame deadline")
     p.add_argument("--prebuild", action="store_true", help="build/load the engine, run once, exit")
     return p
@@ -27,10 +28,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    from .calibration import Calibration
-    from .segmenter import Segmenter
-    from .service import serve
+    setup_logging(logging.INFO)
+    from ..calibration import Calibration
+    from ..segmenter import Segmenter
+    from ..serve.server import serve
 
     try:
         cal = Calibration.load(args.calibration) if args.calibration else None

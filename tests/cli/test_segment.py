@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from omniunet_edge import cli
+from omniunet_edge.cli import segment as cli
 from omniunet_edge.registration import Registrar
 from omniunet_edge.sample import synthetic_scene
 
@@ -86,7 +86,7 @@ def test_bad_files_exit_1_with_one_line(small_onnx, cal_file, tmp_path, capsys):
 def test_without_export_extra_says_what_to_install(tmp_path):
     code = (
         "import sys; sys.modules['torch'] = None; sys.modules['omniunet_export'] = None\n"
-        "from omniunet_edge import cli; sys.exit(cli.main(['-o', 'x.png']))"
+        "from omniunet_edge.cli import segment; sys.exit(segment.main(['-o', 'x.png']))"
     )
     env = {"OMNIUNET_CACHE": str(tmp_path), "PATH": "/usr/bin:/bin"}
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=tmp_path)

@@ -18,8 +18,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from .errors import InputError
-from .segmenter import Segmentation
+from ..errors import InputError
+from ..result import Segmentation
 
 #: encoding -> (dtype, channels)
 ENCODINGS: dict[str, tuple[str, int]] = {
@@ -36,6 +36,10 @@ TOPIC_RAW = "raw_segmentation_mask"
 TOPIC_COLOURED = "colored_segmentation_mask"
 TOPIC_COST = "cost_map"
 TOPIC_CONFIDENCE = "confidence"
+#: Every image topic the node publishes, in this order.
+OUTPUT_TOPICS = (TOPIC_RAW, TOPIC_COLOURED, TOPIC_COST, TOPIC_CONFIDENCE)
+#: The node's input topics (relative names, remapped to the drivers' in the launch file).
+INPUT_TOPICS = {"rgb": "image", "depth": "depth", "thermal": "thermal"}
 
 
 def image_to_array(msg) -> NDArray:

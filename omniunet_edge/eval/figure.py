@@ -7,8 +7,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from .normalise import Normalised
-from .segmenter import Segmentation
+from ..normalise import Normalised
+from ..result import Segmentation
 
 _FONT = cv2.FONT_HERSHEY_SIMPLEX
 _TITLE_H = 28

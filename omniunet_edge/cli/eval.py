@@ -1,4 +1,4 @@
-"""``omniunet-eval``: an exported model against a labelled set. Thin over :mod:`evaluate`."""
+"""``omniunet-eval``: an exported model against a labelled set. Thin over :mod:`omniunet_edge.eval`."""
 
 from __future__ import annotations
 
@@ -7,7 +7,9 @@ import logging
 import sys
 from pathlib import Path
 
-from .errors import OmniUnetError
+from ..contract import MODALITIES
+from ..errors import OmniUnetError
+from .common import add_device, setup_logging
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -21,7 +23,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--split", type=Path, help="file of image ids, one a line (default: every image)")
     p.add_argument("--modalities", default="rgb,depth,thermal",
                    help="sensors to feed, comma-separated (RUGD: rgb); default %(default)s")
-    p.add_argument("--device", default="auto", choices=("auto", "tensorrt", "cuda", "cpu"))
+    add_device(p)
     p.add_argument("--limit", type=int, help="evaluate the first N images only")
     p.add_argument("--json", type=Path, help="write every figure as JSON here")
     p.add_argument("--csv", type=Path, help="write the per-class table as CSV here")
@@ -33,15 +35,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    handler = logging.StreamHandler(sys.stderr)
-    handler.setFormatter(logging.Formatter("%(levelname)s: %(message)s"))
-    logging.getLogger("omniunet_edge").addHandler(handler)
-    logging.getLogger("omniunet_edge").setLevel(logging.WARNING)
-    from .evaluate import evaluate, format_report, write_outputs
-    from .segmenter import Segmenter
+    setup_logging(logging.WARNING)
+    from ..eval.metrics import evaluate
+    from ..eval.report import format_report, write_outputs
+    from ..segmenter import Segmenter
 
     modalities = tuple(m.strip() for m in args.modalities.split(",") if m.strip())
-    unknown = set(modalities) - {"rgb", "depth", "thermal"}
+    unknown = set(modalities) - set(MODALITIES)
     if unknown or "rgb" not in modalities:
         print(f"omniunet-eval: --modalities must include rgb and be among rgb, depth, thermal; got {args.modalities}",
               file=sys.stderr)

@@ -10,10 +10,10 @@ import cv2
 import numpy as np
 import pytest
 
-from omniunet_edge import eval_cli
+from omniunet_edge.cli import eval as eval_cli
 from omniunet_edge.contract import BASEPROD_CLASSES, TerrainClass
 from omniunet_edge.errors import InputError
-from omniunet_edge.evaluate import Evaluation, confusion, image_metrics
+from omniunet_edge.eval.metrics import Evaluation, confusion, image_metrics
 from omniunet_edge.frames import read_frame, read_mask
 from omniunet_edge.registration import Registrar
 from omniunet_edge.sample import synthetic_scene

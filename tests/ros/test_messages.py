@@ -11,7 +11,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from omniunet_edge import ros_messages as rm
+from omniunet_edge.ros import messages as rm
 from omniunet_edge.errors import InputError
 from omniunet_edge.sample import synthetic_scene
 from omniunet_edge.segmenter import Segmenter

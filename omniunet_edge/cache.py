@@ -1,0 +1,72 @@
+"""The per-user cache: cached untrained exports and TensorRT engines.
+
+The one owner of the cache paths. ``$OMNIUNET_CACHE`` moves the whole cache; otherwise it
+is ``$XDG_CACHE_HOME/omniunet-edge`` or ``~/.cache/omniunet-edge``. Each untrained export is
+about 420 MB at 720x900; delete ``models/`` (or the whole folder) to reclaim the space: it
+is rebuilt on next use.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from pathlib import Path
+
+from .contract import DEFAULT_HEIGHT, DEFAULT_WIDTH
+from .errors import ModelError
+
+log = logging.getLogger(__name__)
+
+
+def default_cache_dir() -> Path:
+    """Per-user cache: $OMNIUNET_CACHE, else $XDG_CACHE_HOME/omniunet-edge, else ~/.cache/omniunet-edge."""
+    if os.environ.get("OMNIUNET_CACHE"):
+        return Path(os.environ["OMNIUNET_CACHE"])
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "omniunet-edge"
+
+
+def models_dir() -> Path:
+    """Where cached exports live."""
+    return default_cache_dir() / "models"
+
+
+def tensorrt_dir() -> Path:
+    """Where TensorRT engine and timing caches live."""
+    return default_cache_dir() / "tensorrt"
+
+
+def untrained_model_path(height: int = DEFAULT_HEIGHT, width: int = DEFAULT_WIDTH) -> Path:
+    """The cached untrained export of the published architecture at one size."""
+    return models_dir() / f"omniunet_untrained_{height}x{width}.onnx"
+
+
+def small_model_path(height: int, width: int) -> Path:
+    """The cached untrained export of the reduced test architecture (``sample.SMALL_ARCHITECTURE``)."""
+    return models_dir() / f"omniunet_small_untrained_{height}x{width}.onnx"
+
+
+def checkpoint_model_path(checkpoint_sha256: str, height: int, width: int) -> Path:
+    """The cached export of one checkpoint at one size."""
+    return models_dir() / f"{checkpoint_sha256[:16]}_{height}x{width}.onnx"
+
+
+def ensure_untrained_model(height: int = DEFAULT_HEIGHT, width: int = DEFAULT_WIDTH) -> Path:
+    """The cached untrained export of the published architecture, made on first use
+    through the exporter.
+
+    Raises:
+        ModelError: not cached and the export extra (torch) is not installed.
+    """
+    path = untrained_model_path(height, width)
+    if path.is_file():
+        return path
+    try:
+        from omniunet_export.exporter import export_onnx  # torch: only when needed
+    except ImportError as exc:
+        raise ModelError(
+            f"no --model given and no cached untrained model at {path}; making one needs the export"
+            f" extra: pip install 'omniunet-edge[export]' ({exc})"
+        ) from None
+    log.warning("no --model: exporting the UNTRAINED published architecture to %s (once; ~1 min)", path)
+    return export_onnx(None, path, height=height, width=width, untrained=True)

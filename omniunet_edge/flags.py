@@ -1,0 +1,41 @@
+"""Names of the flags a :class:`~omniunet_edge.result.Segmentation` can carry.
+
+The one owner of every flag name. A flag is ``name -> count``: a pixel count for a
+per-pixel fault, 1 for a whole-frame condition. Templates take the sensor name ``m``
+("depth" or "thermal"; "rgb" where stated) through :func:`flag`.
+"""
+
+from __future__ import annotations
+
+# -- the frames the network saw (normalise) -------------------------------------------------
+#: NaN/inf pixels in the registered, cropped channel; they are left out of min-max and set to 0.
+NONFINITE = "{m}_nonfinite_pixels"
+#: A constant registered channel: it carries no information, so the modality is switched off.
+CONSTANT = "{m}_constant"
+#: The sensor's frame did not arrive (None).
+ABSENT = "{m}_absent"
+#: The frame arrived but the model has no tokenizer for this sensor.
+UNUSED_BY_MODEL = "{m}_not_in_model"
+#: A constant RGB frame (lens cap, dead camera): the network still runs on it.
+RGB_CONSTANT = "rgb_constant"
+
+# -- whole sensor frames, before registration and crop (checks.sensor_faults) --------------
+FRAME_NONFINITE = "{m}_frame_nonfinite_pixels"
+FRAME_IMPLAUSIBLE = "{m}_frame_implausible_pixels"
+FRAME_CONSTANT = "{m}_frame_constant"
+
+# -- what the caller or the rig said ------------------------------------------------------
+#: The driver flagged the frame invalid (``invalid=`` of the segment calls); it was dropped.
+INVALID = "{m}_invalid"
+#: Thermal arrived without depth: there is nowhere to project it onto.
+THERMAL_UNREGISTRABLE = "thermal_unregistrable_without_depth"
+
+# -- timing -------------------------------------------------------------------------------
+#: The result took longer than its deadline (it is still returned).
+LATE = "late"
+
+
+def flag(template: str, modality: str) -> str:
+    """The flag name of ``template`` for one sensor: ``flag(CONSTANT, "depth")`` is
+    ``"depth_constant"``."""
+    return template.format(m=modality)
