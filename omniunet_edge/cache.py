@@ -17,6 +17,9 @@ from .errors import ModelError
 
 log = logging.getLogger(__name__)
 
+#: Above this many bytes of cached models, making another one says how to reclaim space.
+CACHE_WARN_BYTES = 1 << 30
+
 
 def default_cache_dir() -> Path:
     """Per-user cache: $OMNIUNET_CACHE, else $XDG_CACHE_HOME/omniunet-edge, else ~/.cache/omniunet-edge."""
@@ -51,6 +54,25 @@ def checkpoint_model_path(checkpoint_sha256: str, height: int, width: int) -> Pa
     return models_dir() / f"{checkpoint_sha256[:16]}_{height}x{width}.onnx"
 
 
+def cache_bytes(folder: Path | None = None) -> int:
+    """Bytes of the regular files under ``folder`` (default the whole cache)."""
+    root = folder or default_cache_dir()
+    if not root.is_dir():
+        return 0
+    return sum(p.stat().st_size for p in root.rglob("*") if p.is_file() and not p.is_symlink())
+
+
+def warn_if_large(folder: Path | None = None, limit: int = CACHE_WARN_BYTES) -> bool:
+    """Log how big the model cache has grown and how to clean it, once it is over ``limit``."""
+    folder = folder or models_dir()
+    size = cache_bytes(folder)
+    if size > limit:
+        log.warning("the model cache %s holds %.1f GB; delete the files you no longer need (rm %s/*.onnx):"
+                    " an untrained export is rebuilt on next use", folder, size / 1e9, folder)
+        return True
+    return False
+
+
 def ensure_untrained_model(height: int = DEFAULT_HEIGHT, width: int = DEFAULT_WIDTH) -> Path:
     """The cached untrained export of the published architecture, made on first use
     through the exporter.
@@ -69,4 +91,5 @@ def ensure_untrained_model(height: int = DEFAULT_HEIGHT, width: int = DEFAULT_WI
             f" extra: pip install 'omniunet-edge[export]' ({exc})"
         ) from None
     log.warning("no --model: exporting the UNTRAINED published architecture to %s (once; ~1 min)", path)
+    warn_if_large()
     return export_onnx(None, path, height=height, width=width, untrained=True)

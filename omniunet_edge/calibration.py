@@ -3,16 +3,93 @@
 The default is the published MaRTA rig (pipeline.md): a RealSense D435i whose RGB is
 aligned to depth by the camera (1280x720) and an Optris PI-640i (640x480), with a pure
 translation between them, cropped to columns 200..1099 after registration.
+
+A rig file fails closed: every value is checked when a :class:`Calibration` is built, from
+a file (:meth:`Calibration.load`), a dict (:meth:`Calibration.from_dict`) or in code, and
+anything outside the rules below raises a one-line :class:`CalibrationError` naming the
+field. The rules:
+
+* **Types.** Focal lengths, principal points, rotation and translation entries are numbers
+  (int or float, never bool or a string); image sizes and crop columns are integers (a float
+  such as ``28.9`` or even ``28.0`` is refused, never truncated).
+* **Bounds.** Every number is finite. Focal lengths ``FOCAL_PX`` (1..1e5 px); principal
+  point within ``PRINCIPAL_MARGIN`` image sizes of the image (``-W <= cx <= 2W``,
+  ``-H <= cy <= 2H``); image sizes ``IMAGE_SIZE`` (1..16384 px a side);
+  ``|translation| <= MAX_TRANSLATION_M`` (10 m); crop ``0 <= start < end <= depth width``.
+* **Rotation.** 3x3, orthonormal within ``ROTATION_TOLERANCE`` (``R R^T = I``) and a proper
+  rotation (``det R = +1``): a reflection would register thermal mirrored.
+* **File.** A JSON object with exactly the fields :meth:`Calibration.to_dict` writes
+  (``rotation`` may be left out: identity); an unknown or repeated field is refused, as is
+  an unknown field of ``depth``/``thermal``. The path must name a regular file (a FIFO,
+  device or directory is refused before anything is read) of at most ``MAX_FILE_BYTES``.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import numbers
+import os
+import stat
+import tempfile
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from .errors import CalibrationError, one_line
+
+#: Focal lengths, in pixels: a 1 px focal length is already a > 170 degree lens on any sensor.
+FOCAL_PX = (1.0, 1e5)
+#: Image sizes, pixels a side.
+IMAGE_SIZE = (1, 16384)
+#: The principal point may lie this many image sizes outside the image (generous on purpose).
+PRINCIPAL_MARGIN = 1.0
+#: The two cameras of one rig are at most this far apart, in metres.
+MAX_TRANSLATION_M = 10.0
+#: ``|R R^T - I|`` per entry.
+ROTATION_TOLERANCE = 1e-6
+#: A rig file is a few hundred bytes; anything larger than this is not one.
+MAX_FILE_BYTES = 1 << 20
+
+INTRINSIC_FIELDS = ("fx", "fy", "cx", "cy", "width", "height")
+FILE_FIELDS = ("depth", "thermal", "rotation", "translation_m", "crop_columns")
+
+
+def _is_number(v: object) -> bool:
+    return isinstance(v, numbers.Real) and not isinstance(v, bool) and type(v).__name__ != "bool_"
+
+
+def _is_integer(v: object) -> bool:
+    return isinstance(v, numbers.Integral) and not isinstance(v, bool) and type(v).__name__ != "bool_"
+
+
+def _show(v: object, limit: int = 60) -> str:
+    """A short repr of a value for a message."""
+    text = repr(v)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _number(name: str, v: object) -> float:
+    """``v`` as a finite float, or a CalibrationError naming ``name``."""
+    if not _is_number(v):
+        raise CalibrationError(one_line(f"{name} must be a finite number, got {_show(v)} ({type(v).__name__})"))
+    try:
+        f = float(v)
+    except (OverflowError, ValueError):  # an int too large for a float
+        f = math.inf
+    if not math.isfinite(f):
+        raise CalibrationError(one_line(f"{name} must be a finite number, got {_show(v)}"))
+    return f
+
+
+def _integer(name: str, v: object, what: str) -> int:
+    if not _is_integer(v):
+        raise CalibrationError(one_line(f"{name} must be an integer ({what}), got {_show(v)} ({type(v).__name__})"))
+    return int(v)
+
+
+def _sequence(v: object) -> bool:
+    return isinstance(v, Sequence) and not isinstance(v, (str, bytes)) or hasattr(v, "__array__")
 
 
 @dataclass(frozen=True)
@@ -26,16 +103,34 @@ class Intrinsics:
     width: int
     height: int
 
-    def validate(self, name: str) -> None:
-        for key in ("fx", "fy", "cx", "cy"):
-            v = getattr(self, key)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                raise CalibrationError(f"{name}.{key} must be a finite number, got {v!r}")
-        if self.fx <= 0 or self.fy <= 0:
-            raise CalibrationError(f"{name} focal lengths must be positive, got fx={self.fx}, fy={self.fy}")
-        sizes = (self.width, self.height)
-        if any(isinstance(v, bool) or not isinstance(v, int) for v in sizes) or self.width < 1 or self.height < 1:
-            raise CalibrationError(f"{name} size must be positive integers, got {self.width}x{self.height}")
+    def validate(self, name: str) -> Intrinsics:
+        """This camera with its values as plain floats and ints, checked against the module's
+        rules; ``name`` ("depth", "thermal") prefixes the field in the message.
+
+        Raises:
+            CalibrationError: a value of the wrong type or outside its bounds.
+        """
+        vals = {k: _number(f"{name}.{k}", getattr(self, k)) for k in ("fx", "fy", "cx", "cy")}
+        lo, hi = FOCAL_PX
+        for k in ("fx", "fy"):
+            if not lo <= vals[k] <= hi:
+                raise CalibrationError(
+                    f"{name} focal lengths must be positive and within {lo:g}..{hi:g} px, got {name}.{k}={_show(getattr(self, k))}")
+        smin, smax = IMAGE_SIZE
+        sizes = {}
+        for k in ("width", "height"):
+            v = getattr(self, k)
+            if not _is_integer(v) or not smin <= v <= smax:
+                raise CalibrationError(one_line(
+                    f"{name} size must be positive integers within {smin}..{smax} px, got {name}.{k}={_show(v)}"))
+            sizes[k] = int(v)
+        for k, size in (("cx", sizes["width"]), ("cy", sizes["height"])):
+            m = PRINCIPAL_MARGIN * size
+            if not -m <= vals[k] <= size + m:
+                raise CalibrationError(
+                    f"{name}.{k} must lie within {-m:g}..{size + m:g} px (the image, {size} px, give or take"
+                    f" {PRINCIPAL_MARGIN:g} image), got {_show(getattr(self, k))}")
+        return Intrinsics(**vals, **sizes)
 
 
 IDENTITY = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
@@ -47,6 +142,12 @@ class Calibration:
 
     A point ``p`` in the depth camera frame (metres) is ``R @ p + t`` in the thermal frame.
     After registration every stream is cropped to ``frame[:, crop[0]:crop[1]]``.
+
+    Built from anything, it checks and normalises its values (plain floats and ints,
+    tuples), see the module's rules.
+
+    Raises:
+        CalibrationError: a value breaks a rule; the message names the field.
     """
 
     depth: Intrinsics = field(default_factory=lambda: Intrinsics(912.04, 910.34, 660.71, 369.75, 1280, 720))
@@ -56,22 +157,21 @@ class Calibration:
     crop: tuple[int, int] = (200, 1100)
 
     def __post_init__(self) -> None:
-        self.depth.validate("depth")
-        self.thermal.validate("thermal")
-        if len(self.rotation) != 3 or any(len(row) != 3 for row in self.rotation):
-            raise CalibrationError(f"rotation must be 3x3, got {self.rotation!r}")
-        if len(self.translation) != 3 or not all(math.isfinite(float(v)) for v in self.translation):
-            raise CalibrationError(f"translation must be 3 finite numbers, got {self.translation!r}")
-        r = self.rotation
-        # Orthonormal within 1e-6: R R^T = I.
-        for i in range(3):
-            for j in range(3):
-                dot = sum(r[i][k] * r[j][k] for k in range(3))
-                if abs(dot - (1.0 if i == j else 0.0)) > 1e-6:
-                    raise CalibrationError(f"rotation is not orthonormal (row {i} . row {j} = {dot:.6g})")
-        c0, c1 = self.crop
+        for name in ("depth", "thermal"):
+            cam = getattr(self, name)
+            if not isinstance(cam, Intrinsics):
+                raise CalibrationError(f"{name} must be an Intrinsics, got {type(cam).__name__}")
+            object.__setattr__(self, name, cam.validate(name))
+        object.__setattr__(self, "rotation", _rotation(self.rotation))
+        object.__setattr__(self, "translation", _translation(self.translation))
+        crop = self.crop
+        if not _sequence(crop) or len(crop) != 2:
+            raise CalibrationError(one_line(f"crop columns (crop_columns) must be 2 integers (start, end), got {_show(crop)}"))
+        c0, c1 = (_integer(f"crop_columns[{i}]", v, "a pixel column") for i, v in enumerate(crop))
         if not (0 <= c0 < c1 <= self.depth.width):
-            raise CalibrationError(f"crop columns must satisfy 0 <= start < end <= {self.depth.width}, got {self.crop}")
+            raise CalibrationError(f"crop columns must satisfy 0 <= start < end <= {self.depth.width}"
+                                   f" (the depth width), got ({c0}, {c1})")
+        object.__setattr__(self, "crop", (c0, c1))
 
     @property
     def output_size(self) -> tuple[int, int]:
@@ -92,40 +192,173 @@ class Calibration:
         }
 
     @classmethod
-    def from_dict(cls, d: dict) -> Calibration:
+    def from_dict(cls, d: Mapping) -> Calibration:
+        """A calibration from the JSON object :meth:`to_dict` writes, checked strictly.
+
+        Raises:
+            CalibrationError: a missing, unknown or mistyped field ("malformed calibration:
+                ..."), or a value outside its bounds.
+        """
         try:
-            return cls(
-                depth=Intrinsics(**{k: d["depth"][k] for k in ("fx", "fy", "cx", "cy", "width", "height")}),
-                thermal=Intrinsics(**{k: d["thermal"][k] for k in ("fx", "fy", "cx", "cy", "width", "height")}),
-                rotation=tuple(tuple(float(v) for v in row) for row in d.get("rotation", IDENTITY)),
-                translation=tuple(float(v) for v in d["translation_m"]),
-                crop=tuple(int(v) for v in d["crop_columns"]),
-            )
-        except CalibrationError:
-            raise
-        except KeyError as exc:
-            raise CalibrationError(f"malformed calibration: missing field {exc}") from None
-        except (TypeError, ValueError, OverflowError) as exc:
-            raise CalibrationError(one_line(f"malformed calibration: {type(exc).__name__}: {exc}")) from None
+            return _from_dict(cls, d)
+        except _Malformed as exc:
+            raise CalibrationError(f"malformed calibration: {exc}") from None
 
     def save(self, path: str | Path) -> None:
-        """Write the calibration as JSON."""
-        Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
+        """Write the calibration as JSON (atomically: a temporary file renamed over ``path``)."""
+        path = Path(path)
+        text = json.dumps(self.to_dict(), indent=2) + "\n"
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        try:
+            with os.fdopen(fd, "w") as f:
+                f.write(text)
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
 
     @classmethod
     def load(cls, path: str | Path) -> Calibration:
         """Read a calibration JSON file written by :meth:`save` (or by hand).
 
         Raises:
-            CalibrationError: unreadable, not JSON, or inconsistent values.
+            CalibrationError: not a regular file, larger than ``MAX_FILE_BYTES``,
+                unreadable, not JSON, or values that break the module's rules.
         """
+        text = _read_text(Path(path))
         try:
-            d = json.loads(Path(path).read_text())
-        except (OSError, UnicodeDecodeError, ValueError, RecursionError) as exc:
-            raise CalibrationError(f"cannot read calibration {path}: {exc}") from None
+            d = json.loads(text, object_pairs_hook=_unique_keys)
+        except _Malformed as exc:
+            raise CalibrationError(one_line(f"malformed calibration {path}: {exc}")) from None
+        except (ValueError, RecursionError) as exc:
+            raise CalibrationError(one_line(f"cannot read calibration {path}: {type(exc).__name__}: {exc}")) from None
         if not isinstance(d, dict):
             raise CalibrationError(f"calibration {path} must hold a JSON object, got {type(d).__name__}")
-        return cls.from_dict(d)
+        try:
+            return _from_dict(cls, d)
+        except _Malformed as exc:
+            raise CalibrationError(one_line(f"malformed calibration {path}: {exc}")) from None
+        except CalibrationError as exc:
+            raise CalibrationError(one_line(f"calibration {path}: {exc}")) from None
+
+
+class _Malformed(Exception):
+    """A field missing, unknown, repeated or of the wrong kind (not raised to callers)."""
+
+
+def _unique_keys(pairs: list[tuple[str, object]]) -> dict:
+    out: dict = {}
+    for k, v in pairs:
+        if k in out:
+            raise _Malformed(f"field {_show(k)} appears twice")
+        out[k] = v
+    return out
+
+
+def _read_text(path: Path) -> str:
+    """The text of a regular file of at most MAX_FILE_BYTES, without blocking on a FIFO or
+    reading a device."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+    except OSError as exc:
+        raise CalibrationError(one_line(f"cannot read calibration {path}: {exc.strerror or exc}")) from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            kind = ("a directory" if stat.S_ISDIR(st.st_mode) else "a FIFO" if stat.S_ISFIFO(st.st_mode)
+                    else "a device" if stat.S_ISCHR(st.st_mode) or stat.S_ISBLK(st.st_mode)
+                    else "a socket" if stat.S_ISSOCK(st.st_mode) else "not a plain file")
+            raise CalibrationError(f"cannot read calibration {path}: not a regular file ({kind})")
+        if st.st_size > MAX_FILE_BYTES:
+            raise CalibrationError(f"cannot read calibration {path}: {st.st_size} bytes; a rig file is at most"
+                                   f" {MAX_FILE_BYTES} bytes")
+        chunks, size = [], 0
+        while size <= MAX_FILE_BYTES:
+            chunk = os.read(fd, MAX_FILE_BYTES + 1 - size)
+            if not chunk:
+                break
+            chunks.append(chunk)
+            size += len(chunk)
+        if size > MAX_FILE_BYTES:
+            raise CalibrationError(f"cannot read calibration {path}: more than {MAX_FILE_BYTES} bytes")
+        data = b"".join(chunks)
+    except OSError as exc:
+        raise CalibrationError(one_line(f"cannot read calibration {path}: {exc.strerror or exc}")) from None
+    finally:
+        os.close(fd)
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise CalibrationError(one_line(f"cannot read calibration {path}: {exc}")) from None
+
+
+def _from_dict(cls, d: object) -> Calibration:
+    if not isinstance(d, Mapping):
+        raise _Malformed(f"a calibration is a JSON object, got {type(d).__name__}")
+    unknown = [k for k in d if k not in FILE_FIELDS]
+    if unknown:
+        raise _Malformed(one_line(f"unknown field {_show(unknown[0])} (a rig file has {', '.join(FILE_FIELDS)})"))
+    for k in ("depth", "thermal", "translation_m", "crop_columns"):
+        if k not in d:
+            raise _Malformed(f"missing field {k!r}")
+    cams = {}
+    for name in ("depth", "thermal"):
+        cam = d[name]
+        if not isinstance(cam, Mapping):
+            raise _Malformed(one_line(f"{name} must be an object with {', '.join(INTRINSIC_FIELDS)},"
+                                      f" got {type(cam).__name__}"))
+        for k in INTRINSIC_FIELDS:
+            if k not in cam:
+                raise _Malformed(f"missing field {k!r} in {name}")
+        extra = [k for k in cam if k not in INTRINSIC_FIELDS]
+        if extra:
+            raise _Malformed(one_line(f"unknown field {_show(extra[0])} in {name} (it has {', '.join(INTRINSIC_FIELDS)})"))
+        cams[name] = Intrinsics(**{k: cam[k] for k in INTRINSIC_FIELDS})
+    rotation = d.get("rotation", IDENTITY)
+    if not isinstance(rotation, (list, tuple)) or len(rotation) != 3 or any(
+            not isinstance(row, (list, tuple)) or len(row) != 3 for row in rotation):
+        raise _Malformed(one_line(f"rotation must be a 3x3 list of lists, got {_show(rotation)}"))
+    for k, n in (("translation_m", 3), ("crop_columns", 2)):
+        if not isinstance(d[k], (list, tuple)) or len(d[k]) != n:
+            raise _Malformed(one_line(f"{k} must be a list of {n} {'numbers' if n == 3 else 'integers'},"
+                                      f" got {_show(d[k])}"))
+    return cls(depth=cams["depth"], thermal=cams["thermal"], rotation=rotation,
+               translation=d["translation_m"], crop=d["crop_columns"])
+
+
+def _rotation(r: object) -> tuple[tuple[float, float, float], ...]:
+    if not _sequence(r) or len(r) != 3 or any(not _sequence(row) or len(row) != 3 for row in r):
+        raise CalibrationError(one_line(f"rotation must be 3x3, got {_show(r)}"))
+    m = tuple(tuple(_number(f"rotation[{i}][{j}]", r[i][j]) for j in range(3)) for i in range(3))
+    # Orthonormal within the tolerance: R R^T = I.
+    for i in range(3):
+        for j in range(3):
+            dot = sum(m[i][k] * m[j][k] for k in range(3))
+            if abs(dot - (1.0 if i == j else 0.0)) > ROTATION_TOLERANCE:
+                raise CalibrationError(f"rotation is not orthonormal (row {i} . row {j} = {dot:.6g};"
+                                       f" tolerance {ROTATION_TOLERANCE:g})")
+    det = (m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
+           - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+           + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0]))
+    if det < 0:
+        raise CalibrationError(f"rotation is a reflection (det = {det:.6g}); a rig rotation has det +1")
+    return m
+
+
+def _translation(t: object) -> tuple[float, float, float]:
+    if not _sequence(t) or len(t) != 3:
+        raise CalibrationError(one_line(f"translation (translation_m) must be 3 finite numbers (metres), got {_show(t)}"))
+    vals = []
+    for i, v in enumerate(t):
+        try:
+            vals.append(_number(f"translation[{i}]", v))
+        except CalibrationError:
+            raise CalibrationError(one_line(f"translation must be 3 finite numbers (metres), got"
+                                            f" translation_m[{i}] = {_show(v)}")) from None
+    if math.hypot(*vals) > MAX_TRANSLATION_M:
+        raise CalibrationError(f"translation must be at most {MAX_TRANSLATION_M:g} m long (the cameras of one rig),"
+                               f" got {tuple(vals)!r}")
+    return tuple(vals)  # type: ignore[return-value]
 
 
 MARTA = Calibration()

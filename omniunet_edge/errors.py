@@ -36,6 +36,11 @@ class ProviderError(OmniUnetError):
     """An ONNX Runtime execution provider was requested that this build does not have."""
 
 
+class ServiceError(OmniUnetError):
+    """``omniunet-serve`` could not be reached or did not answer: no socket, connection
+    refused, timed out, closed mid-reply, busy, stopping; or its socket is taken."""
+
+
 def one_line(text: str, limit: int = 500) -> str:
     """An error reason on one line (whitespace runs collapsed), at most ``limit`` characters."""
     flat = " ".join(str(text).split())

@@ -23,12 +23,24 @@ RGB_CONSTANT = "rgb_constant"
 FRAME_NONFINITE = "{m}_frame_nonfinite_pixels"
 FRAME_IMPLAUSIBLE = "{m}_frame_implausible_pixels"
 FRAME_CONSTANT = "{m}_frame_constant"
+#: The frame's statistics say it is in another unit than the API's (value 1; the thresholds
+#: are :mod:`checks`' ``UNIT_HEURISTICS``): thermal in Kelvin instead of Celsius, float depth
+#: in millimetres instead of metres. The frame is still used as given.
+THERMAL_LIKELY_KELVIN = "thermal_likely_kelvin"
+DEPTH_LIKELY_MILLIMETRES = "depth_likely_millimetres"
 
 # -- what the caller or the rig said ------------------------------------------------------
 #: The driver flagged the frame invalid (``invalid=`` of the segment calls); it was dropped.
 INVALID = "{m}_invalid"
 #: Thermal arrived without depth: there is nowhere to project it onto.
 THERMAL_UNREGISTRABLE = "thermal_unregistrable_without_depth"
+
+# -- the model's own output (checks.output_fault) ------------------------------------------
+#: The network's output broke the contract (a label >= the class count, a confidence that is
+#: NaN/inf or outside [0, 1], or outputs of the wrong shape or dtype); the value is the number
+#: of bad pixels. The map is unusable: every pixel is label 0 (void/unknown) with confidence
+#: 0, ``Segmentation.usable`` is False and ``cost_map()`` is ``result.UNKNOWN_COST`` everywhere.
+MODEL_OUTPUT_INVALID = "model_output_invalid"
 
 # -- timing -------------------------------------------------------------------------------
 #: The result took longer than its deadline (it is still returned).

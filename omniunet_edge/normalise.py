@@ -4,7 +4,8 @@ Published (pipeline.md): RGB uint8 / 255 in R, G, B order; depth clamped to [0, 
 thermal to [0, 50] C, each then min-max scaled over the whole image. Where the published
 code divides by zero (a constant image) or propagates NaN, this module instead:
 
-* counts NaN/inf pixels as missing, leaves them out of min and max, and gives them 0;
+* counts NaN/inf (and ``numpy.ma`` masked) pixels as missing, leaves them out of min and
+  max, and gives them 0;
 * turns a constant or all-missing depth/thermal image into a zero channel and switches that
   modality off;
 
@@ -42,8 +43,12 @@ def minmax_channel(
     frame: NDArray, clamp: tuple[float, float], name: str, flags: dict[str, int]
 ) -> NDArray[np.float32] | None:
     """Clamp, then min-max over the finite pixels. None when nothing is left to scale
-    (constant or all missing); NaN/inf pixels become 0 and are counted in ``flags``."""
-    x = frame.astype(np.float64, copy=False)
+    (constant or all missing); NaN/inf pixels become 0 and are counted in ``flags``. A
+    ``numpy.ma`` masked pixel counts as NaN (the Segmenter's checks have already turned masks
+    into NaN; this covers direct callers); other ndarray subclasses are read as plain arrays."""
+    if isinstance(frame, np.ma.MaskedArray):
+        frame = frame.astype(np.float64).filled(np.nan)
+    x = np.asarray(frame).astype(np.float64, copy=False)
     finite = np.isfinite(x)
     n_bad = int(x.size - np.count_nonzero(finite))
     if n_bad:

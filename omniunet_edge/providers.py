@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .cache import tensorrt_dir
+from .contract import PRECISIONS
 from .errors import ProviderError
 
 TENSORRT = "TensorrtExecutionProvider"
@@ -112,10 +113,33 @@ class TensorRTConfig:
     builder_optimization_level: int = 3
     device_id: int = 0
     cache_dir: Path | None = None
+    #: Build the engine and have ONNX Runtime dump it as an EP-context model beside the
+    #: engine cache (``omniunet-serve --prebuild``); later sessions load that instead.
+    dump_ep_context: bool = False
 
 
-def tensorrt_options(cfg: TensorRTConfig, model_sha256: str, trt_version: str | None) -> dict[str, str]:
-    """ONNX Runtime TensorRT provider options for one model."""
+def tensorrt_key_options(cfg: TensorRTConfig, precision: str = "fp32") -> tuple[str, ...]:
+    """The options that change the engine, as they enter its cache key."""
+    return (f"fp16={cfg.fp16}", f"ln32={cfg.layer_norm_fp32_fallback}", f"int8={precision == 'int8'}")
+
+
+def tensorrt_engine_folder(cfg: TensorRTConfig, model_sha256: str, trt_version: str | None,
+                           precision: str = "fp32") -> Path:
+    """The engine cache folder of one model, TensorRT version and precision options (also
+    where its prebuilt EP-context model lives, as ONNX Runtime requires)."""
+    root = cfg.cache_dir or tensorrt_dir()
+    return root / engine_cache_key(model_sha256, trt_version, tensorrt_key_options(cfg, precision))
+
+
+def tensorrt_options(cfg: TensorRTConfig, model_sha256: str, trt_version: str | None,
+                     precision: str = "fp32") -> dict[str, str]:
+    """ONNX Runtime TensorRT provider options for one model of ``precision`` (its
+    ``omniunet.precision`` metadata).
+
+    An INT8 export is a QDQ graph: its scales are in the graph, so TensorRT gets the INT8
+    flag (``trt_int8_enable``) and no calibration table; FP16 stays on for the parts the
+    graph keeps in floating point. Option names: ONNX Runtime's
+    ``tensorrt_provider_options.h`` (read at the pinned 1.32)."""
     if not 0 <= cfg.builder_optimization_level <= 5:
         raise ProviderError(f"builder optimisation level must be 0..5, got {cfg.builder_optimization_level}")
     if cfg.workspace_bytes <= 0:
@@ -129,10 +153,13 @@ def tensorrt_options(cfg: TensorRTConfig, model_sha256: str, trt_version: str | 
         "trt_engine_cache_enable": _flag(cfg.engine_cache),
         "trt_timing_cache_enable": _flag(cfg.timing_cache),
     }
+    if precision not in PRECISIONS:
+        raise ProviderError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+    if precision == "int8":
+        opts["trt_int8_enable"] = "1"
     root = cfg.cache_dir or tensorrt_dir()
     if cfg.engine_cache:
-        key = engine_cache_key(model_sha256, trt_version, (f"fp16={cfg.fp16}", f"ln32={cfg.layer_norm_fp32_fallback}"))
-        opts["trt_engine_cache_path"] = str(root / key)
+        opts["trt_engine_cache_path"] = str(tensorrt_engine_folder(cfg, model_sha256, trt_version, precision))
     if cfg.timing_cache:
         # Timing caches are per TensorRT version and GPU, not per model.
         opts["trt_timing_cache_path"] = str(root / f"timing-{trt_version or 'unknown-trt'}")

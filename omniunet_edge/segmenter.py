@@ -6,22 +6,36 @@ module:
 ========== ======================= ==================================================
 stage      module                  what it does
 ========== ======================= ==================================================
-check      :mod:`checks`           shapes, dtypes, invalid sensors, whole-frame faults
+check      :mod:`checks`           shapes, dtypes, invalid sensors, whole-frame faults,
+                                   masks and subclasses to plain arrays, unit heuristics
 register   :mod:`registration`     thermal onto the depth grid, then the rig's crop
 normalise  :mod:`normalise`        the network's (1, 5, H, W) input and modality weights
 infer      :mod:`session`          ONNX Runtime: resize and argmax are in the graph
-result     :mod:`result`           :class:`Segmentation`, timed by :mod:`timing`
+result     :mod:`result`           the output checked (:func:`checks.output_fault`), then
+                                   :class:`Segmentation`, timed by :mod:`timing`
 ========== ======================= ==================================================
 
 Thread-safe: one instance may be called from several threads at once (ONNX Runtime
 sessions are; the statistics take a lock). Every bad frame raises
 :class:`~omniunet_edge.errors.InputError`, never anything that takes the process down.
+
+The network's output is not trusted: every result is checked (labels below the class count,
+confidence finite and in [0, 1]; three numpy reductions). A frame whose output breaks that is
+returned as :meth:`Segmentation.unusable` (void, confidence 0, cost ``UNKNOWN_COST``
+everywhere, ``usable`` False, flag ``model_output_invalid``), never as a NaN map. A model
+that does so on the built-in sample is refused at :meth:`Segmenter.warmup`. Construction
+does not run the network (the published model takes about 1.2 s a frame on a 2-core CPU);
+every service and node calls ``warmup()`` before its first frame, and the per-frame check
+covers a Segmenter that was never warmed up.
 """
 
 from __future__ import annotations
 
+import itertools
 import logging
 import math
+import os
+import time
 from collections.abc import Collection
 from contextlib import contextmanager
 from pathlib import Path
@@ -29,9 +43,22 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
+from . import contract
 from .calibration import MARTA, Calibration
-from .checks import check_deadline, check_frame, check_rgb, check_tensor, drop_invalid, sensor_faults
-from .errors import InputError, ModelError
+from .checks import (
+    check_choice,
+    check_count,
+    check_deadline,
+    check_flag,
+    check_frame,
+    check_positive_number,
+    check_rgb,
+    check_tensor,
+    drop_invalid,
+    sensor_faults,
+    with_missing,
+)
+from .errors import InputError, ModelError, OmniUnetError, one_line
 from .flags import LATE, THERMAL_UNREGISTRABLE
 from .normalise import Normalised, normalise
 from .providers import CUDAConfig, TensorRTConfig
@@ -53,22 +80,31 @@ class Segmenter:
         model_path: an ``.onnx`` written by ``omniunet-export``.
         device: ``"auto"`` (TensorRT, then CUDA, then CPU), ``"tensorrt"``, ``"cuda"`` or
             ``"cpu"``. An explicit device that this onnxruntime lacks raises.
-        calibration: the camera rig, for :meth:`segment`. Default: the MaRTA rig when the
-            model's input size is its cropped size, else none (only
-            :meth:`segment_registered` then works).
+        calibration: the camera rig, for :meth:`segment`: a :class:`Calibration`, or the
+            path (str or Path) of a calibration JSON, read with :meth:`Calibration.load`.
+            Default: the MaRTA rig when the model's input size is its cropped size, else
+            none (only :meth:`segment_registered` then works).
         sampling: thermal registration sampling, ``"floor"`` (published) or ``"bilinear"``.
-        depth_scale: metres per unit of uint16 depth frames (RealSense z16: 0.001).
-        bgr: colour frames arrive as OpenCV B, G, R.
-        threads: CPU intra-op threads; default the physical cores.
-        tensorrt, cuda: provider settings.
-        stats_window: frames kept for :meth:`stats`.
+        depth_scale: metres per unit of uint16 depth frames (RealSense z16: 0.001); a
+            finite number > 0.
+        bgr: colour frames arrive as OpenCV B, G, R (True or False).
+        threads: CPU intra-op threads, an integer 1..1024; default the physical cores.
+        tensorrt, cuda: provider settings (``TensorRTConfig``, ``CUDAConfig``).
+        stats_window: frames kept for :meth:`stats`, an integer >= 1.
         deadline_ms: default per-frame deadline; a result that takes longer is still
             returned, marked ``late`` and counted in :meth:`stats`. None: no deadline.
 
+    Every setting is checked here, before the model loads, so that a wrong one fails once
+    with its name instead of on every frame.
+
     Raises:
-        ModelError: missing, corrupt or not an OmniUnet export of a known contract version,
-            or a size or registration crop that does not match the calibration.
-        ProviderError: the requested device is not available.
+        ModelError: ``model_path`` is not a path; the file is missing, corrupt or not an
+            OmniUnet export of a known contract version, or its size or registration crop
+            does not match the calibration.
+        InputError: a setting of the wrong type or value (``depth_scale="0.001"``,
+            ``threads=0``, ``bgr="yes"``, ``sampling=3``, ``device=None``, ...).
+        CalibrationError: ``calibration`` is a path whose file cannot be read or is invalid.
+        ProviderError: the requested device is unknown or not available.
     """
 
     def __init__(
@@ -86,7 +122,18 @@ class Segmenter:
         stats_window: int = 1000,
         deadline_ms: float | None = None,
     ) -> None:
+        if not isinstance(model_path, (str, os.PathLike)):
+            raise ModelError(f"model_path must be the path of an .onnx file, got {type(model_path).__name__}")
         self.deadline_ms = check_deadline(deadline_ms)
+        sampling = check_choice("sampling", sampling, ("floor", "bilinear"))
+        depth_scale = check_positive_number("depth_scale", depth_scale)
+        bgr = check_flag("bgr", bgr)
+        stats_window = check_count("stats_window", stats_window)
+        if isinstance(calibration, (str, os.PathLike)):
+            calibration = Calibration.load(calibration)
+        elif calibration is not None and not isinstance(calibration, Calibration):
+            raise InputError(f"calibration must be a Calibration, the path of a calibration JSON or None,"
+                             f" got {type(calibration).__name__}")
         self.session = ModelSession(model_path, device, threads=threads, tensorrt=tensorrt, cuda=cuda)
         self.model_path = self.session.path
         self.info = self.session.info
@@ -99,6 +146,7 @@ class Segmenter:
         self.depth_scale = depth_scale
         self.bgr = bgr
         self._stats = RollingStats(stats_window)
+        self._invalid_outputs = itertools.count()  # thread-safe counter, for the log
 
     def _rig_for_model(self, calibration: Calibration | None) -> Calibration | None:
         """The given rig (or MaRTA where the model has its size), checked against the size
@@ -131,9 +179,49 @@ class Segmenter:
         return self.session.node_assignment()
 
     def warmup(self, runs: int = 1) -> float:
-        """Run blank frames through the network (this is when TensorRT builds or loads its
-        engine); returns the ms of the first run."""
-        return self.session.warmup(runs)
+        """Run the built-in sample through the network ``runs`` times (this is when TensorRT
+        builds or loads its engine) and check every output; returns the ms of the first run.
+
+        The sample is :func:`sample.synthetic_scene` of this Segmenter's calibration, through
+        the whole pipeline (checks, registration, normalisation); without a calibration, a
+        deterministic normalised tensor. Warm-up frames are not counted in :meth:`stats`.
+
+        Raises:
+            ModelError: the model's output on the sample breaks the contract (labels >= the
+                class count, NaN/inf or out-of-range confidence), or inference fails: such
+                a model would give an unusable map for every frame.
+        """
+        runs = max(1, check_count("runs", runs, minimum=0))
+        if self.calibration is not None:
+            from .sample import synthetic_scene
+
+            scene = synthetic_scene(self.calibration)
+            norm = self.prepare(scene.rgb, scene.depth, scene.thermal)
+            what = "the built-in synthetic sample"
+        else:
+            norm = Normalised(warmup_tensor(self.size), self._all_sensors(), {})
+            what = "the built-in warm-up tensor"
+        first = 0.0
+        for i in range(runs):
+            t0 = time.perf_counter()
+            try:
+                labels, confidence = self.session.run(norm.image, norm.modalities)
+            except ModelError:
+                raise
+            except OmniUnetError as exc:
+                raise ModelError(one_line(f"model {self.model_path.name} is refused: {exc} (at warm-up)")) from None
+            fault = self.session.output_fault(labels, confidence)
+            if i == 0:
+                first = (time.perf_counter() - t0) * 1e3
+            if fault is not None:
+                raise ModelError(one_line(
+                    f"model {self.model_path.name} is refused: at warm-up on {what} its output breaks the contract"
+                    f" ({fault.reason}; {fault.pixels} of {labels[0].size} pixels); every frame would be unusable"))
+        log.info("warm-up: first run %.0f ms on %s, output checked", first, self.providers[0])
+        return first
+
+    def _all_sensors(self) -> NDArray[np.float32]:
+        return np.array([1.0 if m in self.info.modalities else 0.0 for m in contract.MODALITIES], np.float32)
 
     # -- per frame --------------------------------------------------------------------
 
@@ -157,11 +245,14 @@ class Segmenter:
             deadline_ms: this frame's deadline (default the Segmenter's; ``math.inf``: none).
 
         Each sensor frame is checked whole before registration (NaN/inf, impossible values,
-        a stuck constant frame) and its faults are flagged, as are the repairs normalisation
-        makes.
+        a stuck constant frame, statistics of Kelvin or millimetres) and its faults are
+        flagged, as are the repairs normalisation makes. Frames are numpy arrays or subclasses
+        (converted to plain arrays; any byte order); a ``numpy.ma`` masked depth or thermal
+        pixel is missing, as NaN is; a masked RGB pixel is refused. The network's output is
+        checked: where it breaks the contract the map is :meth:`Segmentation.unusable`.
 
         Raises:
-            InputError: a frame of the wrong shape, dtype or size.
+            InputError: a frame of the wrong type, shape, dtype or size, or a masked RGB pixel.
             ModelError: this Segmenter has no calibration for its model size.
         """
         return self._segment(rgb, depth, thermal, invalid, deadline_ms, registered=False)
@@ -185,7 +276,12 @@ class Segmenter:
     ) -> Segmentation:
         """An already normalised (1, 5, H, W) float32 input (R, G, B, D, T in [0, 1]) -> map.
         Bypasses registration and normalisation; ``modalities`` defaults to every sensor the
-        model has."""
+        model has.
+
+        Raises:
+            InputError: not (1, 5, H, W) float32, NaN/inf or a value outside [0, 1], or
+                ``modalities`` not 3 weights in [0, 1] with RGB > 0.
+        """
         timer = StageTimer()
         timer.mark("register")  # nothing to register
         with self._counting_rejects():
@@ -235,8 +331,7 @@ class Segmenter:
         """Checked frames on the model grid: (rgb, depth metres, thermal, flags). Raw frames
         are registered and cropped first; registered ones only checked."""
         if registered:
-            depth_m, thermal, flags = self._check_frames(rgb, depth, thermal, invalid, self.size, self.size)
-            return rgb, depth_m, thermal, flags
+            return self._check_frames(rgb, depth, thermal, invalid, self.size, self.size)
         return self._register(rgb, depth, thermal, invalid)
 
     def _register(self, rgb, depth, thermal, invalid):
@@ -247,7 +342,7 @@ class Segmenter:
                 f"no calibration for a {self.size[0]}x{self.size[1]} model: pass calibration= or use segment_registered"
             )
         cal = self._registrar.calibration
-        depth_m, thermal, flags = self._check_frames(
+        rgb, depth_m, thermal, flags = self._check_frames(
             rgb, depth, thermal, invalid, (cal.depth.height, cal.depth.width), (cal.thermal.height, cal.thermal.width)
         )
         registered = None
@@ -262,19 +357,21 @@ class Segmenter:
 
     def _check_frames(self, rgb, depth, thermal, invalid, dsize, tsize):
         """Check the frames against the expected sizes (RGB/depth ``dsize``, thermal
-        ``tsize``); drop the ones flagged invalid; depth to float64 metres."""
+        ``tsize``); drop the ones flagged invalid; plain native arrays with masked pixels
+        NaN; depth to float64 metres: (rgb, depth metres, thermal, flags)."""
         depth, thermal, flags = drop_invalid(depth, thermal, invalid)
-        check_rgb(rgb, dsize)
-        depth_m = None
+        rgb = check_rgb(rgb, dsize)
+        depth_m = depth_mask = thermal_mask = None
         if depth is not None:
-            check_frame("depth", depth, dsize)
+            depth, depth_mask = check_frame("depth", depth, dsize)
         if thermal is not None:
-            check_frame("thermal", thermal, tsize, floats_only=True)
+            thermal, thermal_mask = check_frame("thermal", thermal, tsize, floats_only=True)
+            thermal = with_missing(thermal, thermal_mask)
             flags.update(sensor_faults("thermal", thermal))
         if depth is not None:
-            depth_m = depth_to_metres(depth, self.depth_scale)
+            depth_m = with_missing(depth_to_metres(depth, self.depth_scale), depth_mask)
             flags.update(sensor_faults("depth", depth_m))
-        return depth_m, thermal, flags
+        return rgb, depth_m, thermal, flags
 
     def _normalise(self, rgb, depth_m, thermal, flags) -> Normalised:
         norm = normalise(rgb, depth_m, thermal, model_modalities=self.info.modalities,
@@ -285,13 +382,16 @@ class Segmenter:
     def _run_network(self, norm: Normalised, timer: StageTimer, deadline: float | None) -> Segmentation:
         labels, confidence = self.session.run(norm.image, norm.modalities)
         timer.mark("infer")
-        result = Segmentation(
-            labels=labels[0],
-            confidence=confidence[0],
-            classes=self.info.classes,
-            modalities=norm.used,
-            flags=norm.flags,
-        )
+        fault = self.session.output_fault(labels, confidence)
+        if fault is None:
+            result = Segmentation(labels=labels[0], confidence=confidence[0], classes=self.info.classes,
+                                  modalities=norm.used, flags=norm.flags)
+        else:
+            result = Segmentation.unusable(self.size, self.info.classes, norm.used, norm.flags, fault.pixels)
+            n = next(self._invalid_outputs)
+            if n % 100 == 0:
+                log.warning("%s: the network's output breaks the contract (%s); the map is marked unusable"
+                            " (%d such frames so far)", self.model_path.name, fault.reason, n + 1)
         timer.mark("postprocess")
         result.timings = timer.timings()
         if deadline is not None:
@@ -315,4 +415,17 @@ class Segmenter:
             raise
 
 
-__all__ = ["FLAG_LATE", "STAGES", "Segmentation", "Segmenter"]
+def warmup_tensor(size: tuple[int, int]) -> NDArray[np.float32]:
+    """The deterministic normalised (1, 5, H, W) input of :meth:`Segmenter.warmup` without a
+    calibration: smooth gradients and a seeded texture, every value in [0, 1]."""
+    h, w = size
+    yy = np.linspace(0.0, 1.0, h, dtype=np.float32)[:, None]
+    xx = np.linspace(0.0, 1.0, w, dtype=np.float32)[None, :]
+    texture = np.random.default_rng(0).random((h, w), dtype=np.float32)
+    channels = (0.6 * yy + 0.4 * texture, 0.5 * xx + 0.5 * texture, 0.3 + 0.4 * yy * xx,
+                yy * np.ones_like(xx), 0.5 * (xx + texture))
+    image = np.stack([np.broadcast_to(c, (h, w)) for c in channels])[None]
+    return np.ascontiguousarray(np.clip(image, 0.0, 1.0), dtype=np.float32)
+
+
+__all__ = ["FLAG_LATE", "STAGES", "Segmentation", "Segmenter", "warmup_tensor"]

@@ -4,21 +4,33 @@ Loads the file (path checks, provider choice, session options), reads its contra
 metadata, checks its input/output signature against the contract, and runs it: through IO
 binding on a GPU provider, plain ``run`` on the CPU. This is the network stage of the
 pipeline and the public interface the benchmarks time; it knows nothing of sensors.
+
+Under TensorRT, :func:`tensorrt_plan` decides first, from the file alone: its contract
+metadata (read without loading the graph, so a foreign file is refused before any engine
+build), the options its precision needs (INT8 flag for a QDQ graph), and whether a valid
+prebuilt EP-context model (:mod:`engines`) can be loaded instead of building. A build is
+announced with the last build's time and a heartbeat. What ran here: the plan on CPU; no
+TensorRT session (no GPU).
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import os
 import time
 from collections import Counter
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
 
 from . import contract
+from .checks import MAX_THREADS, check_count, check_instance, output_fault
 from .contract import ModelInfo, sha256_file
-from .errors import ModelError, OmniUnetError, one_line
+from .engines import BuildRecord, PrebuiltEngine, build_watch, choose_model_file, ep_context_options, read_metadata
+from .errors import InputError, ModelError, OmniUnetError, one_line
 from .providers import (
     CUDA,
     TENSORRT,
@@ -28,6 +40,8 @@ from .providers import (
     cuda_options,
     physical_cores,
     resolve_providers,
+    tensorrt_engine_folder,
+    tensorrt_key_options,
     tensorrt_options,
     tensorrt_version,
 )
@@ -49,18 +63,32 @@ class ModelSession:
         tensorrt, cuda: provider settings.
 
     Raises:
-        ModelError: missing, corrupt, or not an OmniUnet export of a known contract version.
-        ProviderError: the requested device is not available.
+        ModelError: ``model_path`` is not a path, or the file is missing, corrupt, or not an
+            OmniUnet export of a known contract version.
+        InputError: a setting of the wrong type or value (``device`` not a string,
+            ``threads`` not an integer 1..MAX_THREADS, a provider config of the wrong class).
+        ProviderError: the requested device is unknown or not available.
     """
 
     def __init__(self, model_path: str | Path, device: str = "auto", *, threads: int | None = None,
                  tensorrt: TensorRTConfig | None = None, cuda: CUDAConfig | None = None) -> None:
         import onnxruntime as ort
 
-        path = Path(model_path)
-        if not path.exists():
+        if not isinstance(model_path, (str, os.PathLike)):
+            raise ModelError(f"model_path must be the path of an .onnx file, got {type(model_path).__name__}")
+        if not isinstance(device, str):
+            raise InputError(f"device must be a string ('auto', 'tensorrt', 'cuda' or 'cpu'), got {device!r}")
+        threads = check_count("threads", threads, maximum=MAX_THREADS, optional=True)
+        check_instance("tensorrt", tensorrt, TensorRTConfig)
+        check_instance("cuda", cuda, CUDAConfig)
+        try:
+            path = Path(model_path)
+            exists, is_file = path.exists(), path.is_file()
+        except (OSError, ValueError) as exc:  # a NUL byte, a name too long
+            raise ModelError(one_line(f"model path {model_path!r} cannot be used: {exc}")) from None
+        if not exists:
             raise ModelError(f"model file {path} does not exist")
-        if not path.is_file():
+        if not is_file:
             raise ModelError(f"model path {path} is not a regular file")
         self.path = path
         self.providers_requested = resolve_providers(device, available_providers())
@@ -68,32 +96,45 @@ class ModelSession:
         so.intra_op_num_threads = threads or physical_cores()
         so.log_severity_level = 3
         so.add_session_config_entry("session.record_ep_graph_assignment_info", "1")
-        provider_args = self._provider_args(tensorrt or TensorRTConfig(), cuda or CUDAConfig())
-        if TENSORRT in self.providers_requested:
-            log.warning(
-                "TensorRT builds an engine on first use of a model (minutes on a Jetson); it is cached in %s",
-                provider_args[0][1].get("trt_engine_cache_path", "nowhere (engine cache off)"),
-            )
+        self.tensorrt_plan = (tensorrt_plan(path, tensorrt or TensorRTConfig())
+                              if TENSORRT in self.providers_requested else None)
+        provider_args = self._provider_args(cuda or CUDAConfig())
+        load = self.tensorrt_plan.load_path if self.tensorrt_plan else path
         t0 = time.perf_counter()
-        try:
-            self._session = ort.InferenceSession(str(path), so, providers=provider_args)
-        except Exception as exc:  # onnxruntime raises its own unrelated exception types
-            raise ModelError(one_line(f"cannot load model {path}: {type(exc).__name__}: {exc}")) from None
+        with self._watch_engine_build():
+            try:
+                self._session = ort.InferenceSession(str(load), so, providers=provider_args)
+            except Exception as exc:  # onnxruntime raises its own unrelated exception types
+                raise ModelError(one_line(f"cannot load model {load}: {type(exc).__name__}: {exc}"
+                                          + _checkpoint_hint(path))) from None
         log.info("session for %s ready in %.1f s", path.name, time.perf_counter() - t0)
-        self.info = ModelInfo.from_metadata(self._session.get_modelmeta().custom_metadata_map)
+        meta = self._session.get_modelmeta().custom_metadata_map
+        if self.tensorrt_plan is not None:
+            self.tensorrt_plan.after_build(time.perf_counter() - t0)
+            meta = self.tensorrt_plan.metadata  # an EP-context model does not carry the contract
+        self.info = ModelInfo.from_metadata(meta)
         self._check_signature()
         self._use_binding = self._session.get_providers()[0] in (TENSORRT, CUDA)
 
-    def _provider_args(self, trt: TensorRTConfig, cuda: CUDAConfig) -> list[tuple[str, dict[str, str]]]:
+    def _provider_args(self, cuda: CUDAConfig) -> list[tuple[str, dict[str, str]]]:
         args = []
         for p in self.providers_requested:
             if p == TENSORRT:
-                args.append((p, tensorrt_options(trt, sha256_file(self.path), tensorrt_version())))
+                args.append((p, dict(self.tensorrt_plan.options)))
             elif p == CUDA:
                 args.append((p, cuda_options(cuda)))
             else:
                 args.append((p, {}))
         return args
+
+    def _watch_engine_build(self):
+        """Around the session's creation: where TensorRT will build an engine (no prebuilt
+        one, none in the engine cache), say so, with the last build's time, and keep saying
+        it is still going; else nothing."""
+        plan = self.tensorrt_plan
+        if plan is None or not plan.builds:
+            return contextlib.nullcontext()
+        return build_watch(f"the TensorRT engine of {self.path.name}", plan.engine.last_build_s())
 
     def _check_signature(self) -> None:
         expected = contract.io_signature(self.info.height, self.info.width, self.info.n_classes)
@@ -149,15 +190,105 @@ class ModelSession:
             raise OmniUnetError(one_line(f"inference failed: {type(exc).__name__}: {exc}")) from None
         return labels, confidence
 
+    def output_fault(self, labels: NDArray, confidence: NDArray):
+        """:func:`checks.output_fault` of one :meth:`run`'s outputs against this model's
+        contract: (1, H, W) uint8 labels below the class count, float32 confidence finite and
+        in [0, 1]. None when they hold."""
+        return output_fault(labels, confidence, self.info.n_classes, (1, *self.size))
+
     def warmup(self, runs: int = 1) -> float:
         """Run blank inputs through the network (this is when TensorRT builds or loads its
-        engine); returns the ms of the first run."""
+        engine) and check its outputs; returns the ms of the first run.
+
+        Raises:
+            ModelError: the outputs break the contract (``Segmenter.warmup`` checks the
+                built-in sample instead, through the whole pipeline).
+        """
         image = np.zeros((1, len(contract.CHANNELS), *self.size), dtype=np.float32)
         first = 0.0
         for i in range(max(1, runs)):
             t0 = time.perf_counter()
-            self.run(image, np.ones(len(contract.MODALITIES), dtype=np.float32))
+            labels, confidence = self.run(image, np.ones(len(contract.MODALITIES), dtype=np.float32))
             if i == 0:
                 first = (time.perf_counter() - t0) * 1e3
+            fault = self.output_fault(labels, confidence)
+            if fault is not None:
+                raise ModelError(one_line(f"model {self.path.name} is refused: on a blank input at warm-up its output"
+                                          f" breaks the contract ({fault.reason})"))
         log.info("warm-up: first run %.0f ms on %s", first, self.providers[0])
         return first
+
+
+#: How PyTorch checkpoints begin: a zip archive (torch.save since 1.6) or a raw pickle.
+_CHECKPOINT_MAGIC = (b"PK\x03\x04", b"\x80\x02", b"\x80\x03", b"\x80\x04", b"\x80\x05")
+
+
+def _checkpoint_hint(path: Path) -> str:
+    """Where a model file is a PyTorch checkpoint, what to do with it."""
+    try:
+        with path.open("rb") as f:
+            head = f.read(4)
+    except OSError:
+        return ""
+    if head.startswith(_CHECKPOINT_MAGIC) or path.suffix.lower() in (".pt", ".pth", ".ckpt"):
+        return (f" ({path.name} looks like a PyTorch checkpoint, not an exported model: make one with"
+                f" `omniunet-export {path} -o {path.with_suffix('.onnx').name}`)")
+    return ""
+
+
+@dataclass
+class TensorRTPlan:
+    """How a TensorRT session of one model is made: which file it loads (the model, or its
+    prebuilt EP-context model), with which options, and the contract metadata (read from
+    the model file without loading it, so a foreign file is refused before minutes of
+    engine building, and so the precision can set the INT8 flag)."""
+
+    model: Path
+    load_path: Path
+    options: dict[str, str]
+    metadata: dict[str, str]
+    engine: PrebuiltEngine
+    sha256: str
+    trt_version: str | None
+    key: tuple[str, ...]
+    dump: bool
+
+    @property
+    def builds(self) -> bool:
+        """TensorRT will build an engine: no prebuilt model is loaded and the engine cache
+        holds no engine for this key."""
+        if self.load_path != self.model:
+            return False
+        cache = self.options.get("trt_engine_cache_path")
+        return self.dump or not (cache and any(Path(cache).glob("*.engine")))
+
+    def after_build(self, seconds: float) -> None:
+        """Record the build: its time (shown before the next build), and with ``dump`` what
+        the EP-context model beside it was built from."""
+        if self.load_path != self.model or not self.builds:
+            return
+        self.engine.write_record(BuildRecord(self.sha256, self.trt_version, self.key, self.metadata, seconds))
+        if self.dump:
+            log.warning("prebuilt the TensorRT engine of %s as %s in %.0f s", self.model.name,
+                        self.engine.context_model, seconds)
+
+
+def tensorrt_plan(model: Path, cfg: TensorRTConfig) -> TensorRTPlan:
+    """The :class:`TensorRTPlan` of ``model`` (pure file work: runs on any machine).
+
+    Raises:
+        ModelError: the file is not an OmniUnet export of a known contract.
+    """
+    metadata = read_metadata(model)
+    info = ModelInfo.from_metadata(metadata)
+    sha, trt_version = sha256_file(model), tensorrt_version()
+    key = tensorrt_key_options(cfg, info.precision)
+    engine = PrebuiltEngine(tensorrt_engine_folder(cfg, sha, trt_version, info.precision))
+    options = tensorrt_options(cfg, sha, trt_version, info.precision)
+    if cfg.dump_ep_context:
+        options.update(ep_context_options(engine.context_model))
+        load, meta = model, None
+    else:
+        load, meta = choose_model_file(model, engine, sha, trt_version, key)
+    return TensorRTPlan(model, load, options, dict(meta or metadata), engine, sha, trt_version, key,
+                        cfg.dump_ep_context)

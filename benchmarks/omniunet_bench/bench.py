@@ -25,18 +25,21 @@ from pathlib import Path
 
 import numpy as np
 
+from omniunet_edge.calibration import Calibration
 from omniunet_edge.contract import ModelInfo, sha256_file
+from omniunet_edge.sample import rig_for
 
 from . import __version__, records
 from .flops import count_graph, roofline
 from .host import Host, check_host
 from .profiles import BenchError, Mode, Profile, load_profile, measure_cpu_mode
 from .records import (
-    Baseline, BaselineMemory, BenchRecord, Memory, ModelRecord, Pipeline, ProfileRecord, ProjectionRecord,
+    Baseline, BaselineMemory, BenchRecord, Memory, ModelRecord, PeerRecord, Pipeline, ProfileRecord, ProjectionRecord,
     ProjectionUnavailable, Protocol, Ratio, Ratios, Roofline, Setup, Summary,
 )
+from .peers import PEERS, peer_status
 from .stats import pair_ratio
-from .workers import Worker, start_ours, start_torch
+from .workers import Worker, start_ours, start_peer, start_torch
 
 SCHEMA = records.SCHEMA  # defined in records; kept here too
 RESULTS = Path(__file__).resolve().parent.parent / "results"
@@ -59,6 +62,8 @@ class Options:
     settle_s: float = 0.2
     mode: str | None = None
     allow_mismatch: bool = False
+    calibration: Path | None = None  # the rig of --pipeline's synthetic scene
+    peers: tuple[str, ...] = ()  # peer engines to run beside ours (peers.PEERS)
 
 
 @dataclass
@@ -73,6 +78,7 @@ class Measurement:
     baseline_info: dict | None = None  # the baseline's "info": peak_rss_mb, gpu_peak_mb
     baseline_device: str | None = None
     pipeline_runs: list[dict] = field(default_factory=list)  # every pipeline call, warm-up included
+    peers: dict[str, dict] = field(default_factory=dict)  # name -> ready, agreement, info; or skipped
 
 
 def ort_device(profile: Profile) -> str:
@@ -115,17 +121,36 @@ def run_benchmark(profile: Profile, host: Host, opts: Options, argv: Sequence[st
             f"--precision {opts.precision}: {opts.model.name} is a {info.precision} model; export one at"
             f" {opts.precision} first (this model offers {info.precision} only)"
         )
+    rig = pipeline_rig(opts, (info.height, info.width)) if opts.pipeline else None
     mode = measure_cpu_mode() if profile.kind == "cpu" else profile.mode(opts.mode)
-    m = measure(profile, opts, progress)
+    m = measure(profile, opts, progress, rig)
     return build_record(profile, mode, host, on_own_hardware, info, opts, argv, m)
 
 
-def measure(profile: Profile, opts: Options, progress: Callable[[int], None] | None = None) -> Measurement:
+def pipeline_rig(opts: Options, size: tuple[int, int]) -> Calibration:
+    """The rig whose synthetic scene ``--pipeline`` runs: ``--calibration``, else the
+    built-in one of the model's size.
+
+    Raises:
+        BenchError: no rig for this size, or one of another size.
+    """
+    rig = Calibration.load(opts.calibration) if opts.calibration else rig_for(size)
+    if rig is None:
+        raise BenchError(f"--pipeline on a {size[0]}x{size[1]} model needs --calibration FILE (a rig that crops"
+                         " frames to that size); the built-in rigs crop to 720x900 (MaRTA) and 72x104")
+    if rig.output_size != tuple(size):
+        raise BenchError(f"--calibration {opts.calibration} crops frames to {rig.output_size[0]}x{rig.output_size[1]};"
+                         f" the model takes {size[0]}x{size[1]}")
+    return rig
+
+
+def measure(profile: Profile, opts: Options, progress: Callable[[int], None] | None = None,
+            rig: Calibration | None = None) -> Measurement:
     """Start the workers, run their sides interleaved, collect their reports, stop them."""
     workers: list[Worker] = []
     try:
         t0 = time.perf_counter()
-        ours = start_ours(opts.model, ort_device(profile), opts.pipeline)
+        ours = start_ours(opts.model, ort_device(profile), opts.pipeline, rig.to_dict() if rig else None)
         workers.append(ours)
         start_s = time.perf_counter() - t0
         first_ms = ours.call("run")  # TensorRT builds or loads its engine here
@@ -141,6 +166,7 @@ def measure(profile: Profile, opts: Options, progress: Callable[[int], None] | N
                 twin = start_torch(opts.model, opts.checkpoint, opts.extra_modality, tdev, name="control")
                 workers.append(twin)
                 sides[CONTROL] = lambda: twin.call("run")
+        peers = _start_peers(opts, ours, workers, sides)
         pipe_runs: list[dict] = []
         if opts.pipeline:
             def pipeline_side() -> float:
@@ -152,11 +178,41 @@ def measure(profile: Profile, opts: Options, progress: Callable[[int], None] | N
         series = dict(zip(sides, timed))
         ours_info = ours.call("info")
         base_info = base.call("info") if base is not None else None
+        _finish_peers(peers)
     finally:
         for w in workers:
             w.stop()
     return Measurement(series=series, worker_start_s=start_s, session_s=ours.ready["session_s"], first_run_ms=first_ms,
-                       ours_info=ours_info, baseline_info=base_info, baseline_device=tdev, pipeline_runs=pipe_runs)
+                       ours_info=ours_info, baseline_info=base_info, baseline_device=tdev, pipeline_runs=pipe_runs,
+                       peers={n: {k: v for k, v in p.items() if k != "worker"} for n, p in peers.items()})
+
+
+def _start_peers(opts: Options, ours: Worker, workers: list[Worker], sides: dict) -> dict[str, dict]:
+    """Start each available peer on ours' input (its labels kept for the agreement); one
+    entry with the reason for each peer that cannot run here."""
+    out: dict[str, dict] = {}
+    if not opts.peers:
+        return out
+    image, modalities = ours.call("input")
+    ours_labels = ours.call("labels")
+    for name in opts.peers:
+        status = peer_status(name)
+        if not status.available:
+            out[name] = {"skipped": status.reason}
+            continue
+        w = start_peer(opts.model, name, image, modalities)
+        workers.append(w)
+        sides[name] = lambda w=w: w.call("run")
+        out[name] = {"worker": w, "ready": w.ready, "ours_labels": ours_labels}
+    return out
+
+
+def _finish_peers(peers: dict[str, dict]) -> None:
+    for p in peers.values():
+        if "worker" in p:
+            labels = p["worker"].call("labels")
+            p["agreement"] = float(np.mean(labels == p.pop("ours_labels")))
+            p["info"] = p["worker"].call("info")
 
 
 def build_record(profile: Profile, mode: Mode, host: Host, on_profile_hardware: bool, info: ModelInfo,
@@ -184,7 +240,23 @@ def build_record(profile: Profile, mode: Mode, host: Host, on_profile_hardware: 
         ratios=ratios_record(profile, m, ours, baseline),
         memory=memory_record(m),
         projection=project(opts.model, mode, opts.precision),
+        peers=peer_records(m),
     )
+
+
+def peer_records(m: Measurement) -> tuple[PeerRecord, ...]:
+    out = []
+    for name, p in m.peers.items():
+        title = PEERS[name][0] if name in PEERS else name
+        if "skipped" in p:
+            out.append(PeerRecord(name=name, title=title, skipped=p["skipped"]))
+            continue
+        out.append(PeerRecord(
+            name=name, title=title, version=p["ready"]["version"], precision=p["ready"]["precision"],
+            compile_s=p["ready"]["compile_s"], label_agreement=p["agreement"], stats=Summary.of(m.series[name]),
+            ours_over_peer_median_pair=pair_ratio(m.series[OURS], m.series[name]), peak_rss_mb=p["info"]["peak_rss_mb"],
+        ))
+    return tuple(out)
 
 
 def profile_record(profile: Profile, mode: Mode, precision: str) -> ProfileRecord:
@@ -304,6 +376,9 @@ def format_table(record: BenchRecord) -> str:
     if record.control is not None:
         lines.append(row("control: a second torch eager worker (here)", record.control))
     lines.append(row(f"ours: ONNX Runtime {record.providers[0].replace('ExecutionProvider', '')} (here)", record.ours))
+    for p in record.peers:
+        if p.stats is not None:
+            lines.append(row(f"peer: {p.name} (here)", p.stats))
     if record.pipeline is not None:
         lines.append(row("ours: Segmenter on raw frames (here)", record.pipeline.total))
         st = record.pipeline.stages
@@ -328,6 +403,13 @@ def format_table(record: BenchRecord) -> str:
     setup = record.setup
     lines.append(f"setup: session {setup.ours_session_s:.1f} s, first run {setup.ours_first_run_ms:.0f} ms"
                  " (includes a TensorRT engine build where TensorRT runs)")
+    for p in record.peers:
+        if p.skipped is not None:
+            lines.append(f"peer {p.name} skipped: {p.skipped}")
+        else:
+            lines.append(f"peer {p.name} ({p.title}; OpenVINO {p.version}, inference precision {p.precision}):"
+                         f" label agreement with ours {100 * p.label_agreement:.2f} %, ours / peer"
+                         f" {p.ours_over_peer_median_pair:.3f}, compile {p.compile_s:.1f} s, peak RSS {p.peak_rss_mb:.0f} MB")
     return "\n".join(lines)
 
 

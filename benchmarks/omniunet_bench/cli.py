@@ -10,6 +10,7 @@ from omniunet_edge.contract import DEFAULT_HEIGHT, DEFAULT_WIDTH, PRECISIONS
 from omniunet_edge.errors import OmniUnetError
 
 from .host import check_host, detect_host, host_matches
+from .peers import PEERS
 from .profiles import PROFILE_NAMES, BenchError, load_profile
 
 
@@ -31,10 +32,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--iterations", type=int, default=20)
     p.add_argument("--warmup", type=int, default=3)
     p.add_argument("--baseline", choices=("torch",), help="run the exact PyTorch model eager, interleaved")
+    p.add_argument("--peer", action="append", default=[], choices=sorted(PEERS), dest="peers",
+                   help="also run this engine on the same file, interleaved (repeatable; optional dependency:"
+                   " skipped with one line where absent)")
     p.add_argument("--control", action="store_true", help="also run the baseline against itself (fairness check)")
     p.add_argument("--pipeline", action="store_true", help="also time the whole Segmenter on raw frames")
+    p.add_argument("--calibration", type=Path, metavar="FILE",
+                   help="rig of --pipeline's synthetic scene (default: the built-in rig of the model's size)")
     p.add_argument("--settle", type=float, default=0.2, help="idle seconds between steps (default %(default)s)")
     p.add_argument("--allow-mismatch", action="store_true", help="run a GPU profile on other hardware, labelled")
+    rate = p.add_argument_group("sensor rate (instead of the paper's protocol)")
+    rate.add_argument("--rate", type=float, metavar="HZ", help="offer raw frames at this rate and measure what comes out")
+    rate.add_argument("--duration", type=float, default=30.0, metavar="S", help="seconds to offer frames (default %(default)s)")
+    rate.add_argument("--service", type=Path, metavar="SOCKET", help="offer them to the omniunet-serve at this socket")
     p.add_argument("--json", type=Path, help="write the JSON record here")
     p.add_argument("--record", action="store_true", help="write the record under benchmarks/results/ and regenerate the table")
     return p
@@ -60,8 +70,11 @@ def resolve_model(args: argparse.Namespace) -> Path:
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
-    from .bench import Options, format_table, run_benchmark, write_record
-
+    try:
+        from .bench import Options, format_table, run_benchmark, write_record
+    except ImportError as exc:
+        print(f"omniunet-bench: needs the bench extra (pip install 'omniunet-edge[bench]'): {exc}", file=sys.stderr)
+        return 1
     try:
         host = detect_host()
         name = args.device
@@ -71,11 +84,18 @@ def main(argv: list[str] | None = None) -> int:
         if args.iterations < 1 or args.warmup < 0:
             raise BenchError("--iterations must be >= 1 and --warmup >= 0")
         check_host(profile, host, args.allow_mismatch)  # refuse before any export or warm-up
-        model = resolve_model(args)
+        if args.rate is not None:
+            return _rate(args, argv, host, profile)
+        try:
+            model = resolve_model(args)
+        except ImportError as exc:
+            raise BenchError(f"exporting a model needs the export extra (pip install 'omniunet-edge[export]'),"
+                             f" or pass --model FILE.onnx: {exc}") from None
         opts = Options(model=model, checkpoint=args.checkpoint, extra_modality=args.extra_modality,
                        precision=args.precision, iterations=args.iterations, warmup=args.warmup,
                        baseline=args.baseline, pipeline=args.pipeline, control=args.control,
-                       settle_s=args.settle, mode=args.mode, allow_mismatch=args.allow_mismatch)
+                       settle_s=args.settle, mode=args.mode, allow_mismatch=args.allow_mismatch,
+                       calibration=args.calibration, peers=tuple(args.peers))
         bar = _progress(args.warmup + args.iterations)
         try:
             record = run_benchmark(profile, host, opts, argv, progress=lambda i: bar.update(1))
@@ -84,6 +104,9 @@ def main(argv: list[str] | None = None) -> int:
     except (BenchError, OmniUnetError) as exc:
         print(f"omniunet-bench: {exc}", file=sys.stderr)
         return 1
+    for peer in record.peers:
+        if peer.skipped is not None:
+            print(f"omniunet-bench: peer {peer.name} skipped: {peer.skipped}", file=sys.stderr)
     print(format_table(record))
     if args.json:
         args.json.write_text(record.to_json())
@@ -93,6 +116,39 @@ def main(argv: list[str] | None = None) -> int:
         path = write_record(record)
         update_readme()
         print(f"recorded {path}; benchmarks/README.md table regenerated")
+    return 0
+
+
+def _rate(args: argparse.Namespace, argv: list[str], host, profile) -> int:
+    """``--rate``: frames at sensor rate through the Segmenter or the service."""
+    import math
+
+    from omniunet_edge.calibration import Calibration
+    from omniunet_edge.contract import ModelInfo
+    from omniunet_edge.engines import read_metadata
+    from omniunet_edge.sample import rig_for
+    from omniunet_edge.segmenter import Segmenter
+
+    from .bench import ort_device
+    from .rate import run_rate, write_rate_record
+
+    if not (args.rate > 0 and math.isfinite(args.rate) and args.duration > 0 and math.isfinite(args.duration)):
+        raise BenchError(f"--rate and --duration must be positive, got {args.rate:g} Hz for {args.duration:g} s")
+    model = resolve_model(args)
+    info = ModelInfo.from_metadata(read_metadata(model))
+    rig = Calibration.load(args.calibration) if args.calibration else rig_for((info.height, info.width))
+    # Through the service, the local Segmenter only describes the model and supplies the rig.
+    seg = Segmenter(model, device="cpu" if args.service else ort_device(profile), calibration=rig)
+    record = run_rate(seg, args.rate, args.duration, host, argv, service=args.service)
+    print(record.line())
+    if args.json:
+        args.json.write_text(record.to_json())
+    if args.record:
+        from .table import update_readme
+
+        path = write_rate_record(record)
+        update_readme()
+        print(f"recorded {path}; benchmarks/README.md tables regenerated")
     return 0
 
 

@@ -328,6 +328,34 @@ def _optional(cls: Any, d: Mapping[str, Any] | None) -> Any:
 
 
 @dataclass(frozen=True)
+class PeerRecord:
+    """One peer engine run beside ours on the same file and input (``--peer``); ``skipped``
+    holds the reason where it could not run, and then nothing else is filled."""
+
+    name: str
+    title: str
+    skipped: str | None = None
+    version: str | None = None
+    precision: str | None = None  # the engine's inference precision, as it reports it
+    compile_s: float | None = None
+    label_agreement: float | None = None  # fraction of pixels whose label equals ours (ORT FP32)
+    stats: Summary | None = None
+    ours_over_peer_median_pair: float | None = None
+    peak_rss_mb: float | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        d = _plain(self)
+        d["stats"] = None if self.stats is None else self.stats.to_dict()
+        return d
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> PeerRecord:
+        d = dict(d)
+        d["stats"] = _optional(Summary, d.get("stats"))
+        return cls(**d)
+
+
+@dataclass(frozen=True)
 class BenchRecord:
     """One benchmark run (see the module docstring for the structure)."""
 
@@ -351,9 +379,18 @@ class BenchRecord:
     ratios: Ratios
     memory: Memory
     projection: ProjectionRecord | None
+    #: Peer engines (``--peer``); the key is written only when there are some, so records
+    #: made before peers existed read and write back unchanged.
+    peers: tuple[PeerRecord, ...] = ()
 
     def to_dict(self) -> dict[str, Any]:
         """The JSON object of schema ``omniunet-bench/1``, keys in the schema's order."""
+        d = self._to_dict()
+        if self.peers:
+            d["peers"] = [p.to_dict() for p in self.peers]
+        return d
+
+    def _to_dict(self) -> dict[str, Any]:
         return {
             "schema": self.schema,
             "created": self.created,
@@ -384,8 +421,8 @@ class BenchRecord:
     def from_dict(cls, d: Mapping[str, Any]) -> BenchRecord:
         if d.get("schema") != SCHEMA:
             raise ValueError(f"record schema {d.get('schema')!r}, expected {SCHEMA!r}")
-        expected = ["schema", *(f.name for f in fields(cls))]
-        if sorted(d) != sorted(expected):
+        expected = ["schema", *(f.name for f in fields(cls) if f.name != "peers")]
+        if sorted(k for k in d if k != "peers") != sorted(expected):
             raise ValueError(f"record keys {sorted(d)}, expected {sorted(expected)}")
         return cls(
             created=d["created"],
@@ -406,6 +443,7 @@ class BenchRecord:
             ratios=Ratios.from_dict(d["ratios"]),
             memory=Memory.from_dict(d["memory"]),
             projection=_projection_from_dict(d["projection"]),
+            peers=tuple(PeerRecord.from_dict(p) for p in d.get("peers", ())),
         )
 
     @classmethod

@@ -25,6 +25,10 @@ from omniunet_edge.segmenter import Segmenter
 
 #: Every REJECT_EVERY-th frame is malformed (the runtime must refuse it).
 REJECT_EVERY = 50
+#: The soak's bounds: RSS growth from the reference frame to the end (percent), and p99
+#: latency of the last window over the first (after warm-up).
+MAX_RSS_GROWTH_PCT = 5.0
+MAX_P99_DRIFT = 1.5
 
 
 def current_rss_mb() -> float:
@@ -110,6 +114,20 @@ class SoakReport:
             "p99_drift": round(p99_last / p99_first, 3),
             "latency_mean_ms": round(float(np.mean(self.latency_ms)), 3),
         }
+
+    def verdict(self, max_rss_growth_pct: float = MAX_RSS_GROWTH_PCT,
+                max_p99_drift: float = MAX_P99_DRIFT) -> tuple[bool, str]:
+        """Whether the run held its bounds, and one line that says so with the figures."""
+        s = self.summary()
+        checks = [
+            (s["rss_growth_pct"] <= max_rss_growth_pct,
+             f"RSS {s['rss_growth_pct']:+.2f} % (frame {s['rss_reference_frame']} to the end)"
+             f" {'<=' if s['rss_growth_pct'] <= max_rss_growth_pct else '>'} {max_rss_growth_pct:g} %"),
+            (s["p99_drift"] <= max_p99_drift,
+             f"p99 drift {s['p99_drift']:.2f}x {'<=' if s['p99_drift'] <= max_p99_drift else '>'} {max_p99_drift:g}x"),
+        ]
+        ok = all(c for c, _ in checks)
+        return ok, f"{'PASS' if ok else 'FAIL'}: " + ", ".join(text for _, text in checks)
 
     def to_dict(self) -> dict:
         d = asdict(self)

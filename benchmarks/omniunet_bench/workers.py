@@ -10,6 +10,7 @@ the protocol favours neither side (ratio about 1.0).
 
 from __future__ import annotations
 
+import logging
 import multiprocessing as mp
 import resource
 import time
@@ -18,6 +19,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from .profiles import BenchError
+
+log = logging.getLogger(__name__)
 
 def _peak_rss_mb() -> float:
     """This process's peak resident set. VmHWM belongs to the process's own memory map;
@@ -43,17 +47,20 @@ def _serve(conn, handlers: dict[str, Any]) -> None:
             conn.send(("error", traceback.format_exc()))
 
 
-def ours_worker(conn, model_path: str, device: str, pipeline: bool) -> None:
-    """The ONNX Runtime side: a Segmenter's session, run bare, and the whole pipeline."""
+def ours_worker(conn, model_path: str, device: str, pipeline: bool, rig: dict | None = None) -> None:
+    """The ONNX Runtime side: a Segmenter's session, run bare, and the whole pipeline
+    (on the synthetic scene of ``rig``, a ``Calibration.to_dict()``; default the built-in
+    rig of the model's size)."""
     try:
         import numpy as np
 
+        from omniunet_edge.calibration import Calibration
         from omniunet_edge.sample import synthetic_scene
         from omniunet_edge.segmenter import Segmenter
         from omniunet_export.reference import rule_input  # torch-free
 
         t0 = time.perf_counter()
-        seg = Segmenter(model_path, device=device)
+        seg = Segmenter(model_path, device=device, calibration=Calibration.from_dict(rig) if rig else None)
         session_s = time.perf_counter() - t0
         h, w = seg.size
         frames = None
@@ -61,8 +68,8 @@ def ours_worker(conn, model_path: str, device: str, pipeline: bool) -> None:
             frames = synthetic_scene(seg.calibration)
             norm = seg.prepare(frames.rgb, frames.depth, frames.thermal)
             image, modalities = norm.image, norm.modalities
-        elif pipeline:
-            raise RuntimeError(f"--pipeline needs a calibration for the {h}x{w} model (the MaRTA crop is 720x900)")
+        elif pipeline:  # the parent checks this first; kept for a direct caller
+            raise RuntimeError(f"--pipeline needs a calibration for the {h}x{w} model")
         else:
             image, modalities = rule_input(h, w), np.ones(3, np.float32)
         session = seg.session
@@ -84,7 +91,11 @@ def ours_worker(conn, model_path: str, device: str, pipeline: bool) -> None:
         return {"providers": seg.providers, "node_assignment": seg.node_assignment(), "peak_rss_mb": _peak_rss_mb(),
                 "model": seg.info.to_metadata(), "size": [h, w]}
 
-    _serve(conn, {"run": run, "pipeline": run_pipeline, "info": info})
+    def labels():
+        return session.run(image, modalities)[0]
+
+    _serve(conn, {"run": run, "pipeline": run_pipeline, "info": info, "input": lambda: (image, modalities),
+                  "labels": labels})
 
 
 def torch_worker(conn, model_path: str, checkpoint: str | None, extra_modality: str | None, device: str) -> None:
@@ -148,28 +159,47 @@ class Worker:
         status, payload = parent.recv()
         if status != "ok":
             proc.join(5)
-            raise RuntimeError(f"{name} worker failed to start:\n{payload}")
+            raise WorkerError(f"{name} worker failed to start: {_last_line(payload)}")
         return cls(name, proc, parent, payload)
 
     def call(self, cmd: str):
         self.conn.send(cmd)
         status, payload = self.conn.recv()
         if status != "ok":
-            raise RuntimeError(f"{self.name} worker failed on {cmd!r}:\n{payload}")
+            raise WorkerError(f"{self.name} worker failed on {cmd!r}: {_last_line(payload)}")
         return payload
 
     def stop(self) -> None:
         try:
             self.call("quit")
-        except (EOFError, OSError, RuntimeError):
+        except (EOFError, OSError, WorkerError):
             pass
         self.process.join(10)
         if self.process.is_alive():
             self.process.kill()
 
 
-def start_ours(model: Path, device: str, pipeline: bool) -> Worker:
-    return Worker.start("ours", ours_worker, str(model), device, pipeline)
+class WorkerError(BenchError):
+    """A worker process failed; the message is the last line of its traceback (the full
+    traceback is logged at DEBUG)."""
+
+
+def _last_line(tb: str) -> str:
+    log.debug("worker traceback:\n%s", tb)
+    lines = [line for line in str(tb).strip().splitlines() if line.strip()]
+    return lines[-1].strip() if lines else "no reason given"
+
+
+def start_ours(model: Path, device: str, pipeline: bool, rig: dict | None = None) -> Worker:
+    return Worker.start("ours", ours_worker, str(model), device, pipeline, rig)
+
+
+def start_peer(model: Path, name: str, image, modalities) -> Worker:
+    from omniunet_edge.providers import physical_cores
+
+    from .peers import peer_worker
+
+    return Worker.start(name, peer_worker, str(model), name, image, modalities, physical_cores())
 
 
 def start_torch(model: Path, checkpoint: Path | None, extra_modality: str | None, device: str, name: str = "torch") -> Worker:

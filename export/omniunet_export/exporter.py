@@ -205,6 +205,9 @@ def export_onnx(
     int8_symmetric: bool = False,
     min_agreement: float | None = None,
     calibration: str | Path | None = None,
+    int8_calibration: str = "auto",
+    int8_search: bool = True,
+    int8_budget_s: float | None = None,
 ) -> Path:
     """Export an OmniUnet checkpoint to one self-contained, verified ONNX file.
 
@@ -236,6 +239,12 @@ def export_onnx(
             99.5 % FP16).
         calibration: deprecated alias of ``int8_frames`` (DeprecationWarning); removed in
             the next release.
+        int8_calibration: ``"minmax"``, ``"percentile"``, ``"entropy"``, or ``"auto"`` (the
+            one whose fully quantised graph agrees best; see :mod:`int8_search`).
+        int8_search: when the fully quantised graph misses ``min_agreement``, search for the
+            few most sensitive blocks to keep in FP32 (on by default).
+        int8_budget_s: seconds the INT8 method choice and search may take (default
+            :data:`int8_search.SEARCH_BUDGET_S`).
 
     Raises:
         CheckpointError: the checkpoint cannot be loaded.
@@ -279,6 +288,8 @@ def export_onnx(
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.{os.getpid()}.partial")
     t0 = time.perf_counter()
+    log.info("exporting the %dx%d graph (opset %d; about a minute for the published architecture on 2 cores)",
+             height, width, opset)
     try:
         proto = _export_proto(model, height, width, opset)
         check_graph(proto, height, width, cfg.n_classes)
@@ -290,13 +301,16 @@ def export_onnx(
         onnx.checker.check_model(str(tmp), full_check=True)
         log.info("exported %dx%d in %.1f s: %.1f MB", height, width, time.perf_counter() - t0, tmp.stat().st_size / 1e6)
         if verify:
+            log.info("verifying: ONNX Runtime against PyTorch on every modality subset and a random frame")
             report = verify_onnx(tmp, model, height, width)
             for line in report.lines():
                 log.info("verify: %s", line)
             if not report.passed:
                 raise ExportError("ONNX Runtime disagrees with PyTorch:\n  " + "\n  ".join(report.lines()))
         if precision != "fp32":
-            _lower(tmp, info, precision, height, width, int8_frames, int8_symmetric, min_agreement)
+            log.info("lowering to %s and checking label agreement with FP32", precision)
+            _lower(tmp, info, precision, height, width, int8_frames, int8_symmetric, min_agreement,
+                   int8_calibration, int8_search, int8_budget_s)
         os.replace(tmp, out)
     finally:
         tmp.unlink(missing_ok=True)
@@ -304,7 +318,8 @@ def export_onnx(
 
 
 def _lower(path: Path, info: ModelInfo, precision: str, height: int, width: int,
-           int8_frames: str | Path | None, int8_symmetric: bool, min_agreement: float | None) -> None:
+           int8_frames: str | Path | None, int8_symmetric: bool, min_agreement: float | None,
+           int8_calibration: str = "auto", int8_search: bool = True, int8_budget_s: float | None = None) -> None:
     """Replace the verified FP32 file at ``path`` by its ``precision`` graph, metadata kept."""
     from dataclasses import replace
 
@@ -314,7 +329,8 @@ def _lower(path: Path, info: ModelInfo, precision: str, height: int, width: int,
     try:
         lower_precision(path, low, precision, height=height, width=width,
                         int8_frames=Path(int8_frames) if int8_frames else None, int8_symmetric=int8_symmetric,
-                        min_agreement=min_agreement)
+                        min_agreement=min_agreement, int8_calibration=int8_calibration, int8_search=int8_search,
+                        int8_budget_s=int8_budget_s)
         proto = onnx.load(str(low))
         del proto.metadata_props[:]
         onnx.helper.set_model_props(proto, replace(info, precision=precision).to_metadata())

@@ -368,12 +368,38 @@ class OutConv(nn.Module):
         return self.conv(x)
 
 
-class OmniUnet(nn.Module):
-    """The published OmniUnet. Module order follows the published ``state_dict``."""
+def _published_modalities(max_channels: int, extra_modality: str | None) -> tuple[str, ...]:
+    """The sensors of the published ``max_channels`` argument (3: RGB, 4: RGB + one, 5: all)."""
+    if max_channels == 3 or max_channels == 5:
+        if extra_modality is not None:
+            raise ValueError(f"extra_modality is only for max_channels=4, got max_channels={max_channels}")
+        return MODALITIES[:1] if max_channels == 3 else MODALITIES
+    if max_channels == 4:
+        if extra_modality not in MODALITIES[1:]:
+            raise ValueError(f"max_channels=4 needs extra_modality 'depth' or 'thermal', got {extra_modality!r}")
+        return ("rgb", extra_modality)
+    raise ValueError(f"max_channels must be 3, 4 or 5 (R, G, B [, D] [, T]), got {max_channels!r}")
 
-    def __init__(self, cfg: OmniUnetConfig | None = None) -> None:
+
+class OmniUnet(nn.Module):
+    """The published OmniUnet. Module order follows the published ``state_dict``.
+
+    Build it from a config, ``OmniUnet(OmniUnetConfig(n_classes=25, modalities=("rgb",)))``,
+    or with the published code's arguments, ``OmniUnet(max_channels=5, n_classes=8)``
+    (``max_channels=4`` needs ``extra_modality="depth"`` or ``"thermal"``: the weights cannot
+    tell which sensor the one extra tokenizer was trained on).
+    """
+
+    def __init__(self, cfg: OmniUnetConfig | None = None, *, max_channels: int | None = None,
+                 n_classes: int | None = None, extra_modality: str | None = None) -> None:
         super().__init__()
-        self.cfg = cfg = cfg or OmniUnetConfig()
+        if cfg is not None and (max_channels is not None or n_classes is not None or extra_modality is not None):
+            raise ValueError("give either an OmniUnetConfig or the published arguments (max_channels, n_classes)")
+        if cfg is None:
+            cfg = OmniUnetConfig(n_classes=8 if n_classes is None else n_classes,
+                                 modalities=_published_modalities(5 if max_channels is None else max_channels,
+                                                                  extra_modality))
+        self.cfg = cfg
         dims = cfg.dims
         for k in range(1, len(dims)):
             cin = dims[-k]

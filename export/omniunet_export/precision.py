@@ -6,7 +6,9 @@
   on representative frames: the synthetic scenes, or a user's labelled frames (the INT8
   frame folder, ``omniunet-export --int8-frames DIR``). Kept in FP32:
   the last convolution (the logits), the bicubic head, LayerNorm, Softmax and Gelu (never
-  quantised).
+  quantised). The calibration method (min-max, percentile, entropy) is chosen by agreement
+  unless fixed, and when the fully quantised graph misses the agreement target a search
+  keeps the few most sensitive blocks in FP32 (:mod:`int8_search`).
 * FP16: weights and arithmetic in FP16, for CUDA/TensorRT. Kept in FP32: LayerNorm, Softmax,
   the resize/argmax head; the graph's inputs and outputs stay float32.
 
@@ -18,7 +20,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -27,12 +29,25 @@ import onnx
 from omniunet_edge import contract
 from omniunet_edge.errors import ExportError
 
+from .int8_search import (
+    CALIBRATIONS,
+    INT8_OPS,
+    Int8Options,
+    Int8Report,
+    calibrate,
+    head_and_logits_nodes,
+    search_int8,
+)
+from .int8_search import quantize as _quantize
+
+__all__ = ["CALIBRATIONS", "INT8_OPS", "MIN_AGREEMENT", "Agreement", "Int8Options", "Int8Report", "convert_fp16",
+           "frame_source", "gate_frames", "label_agreement", "labelled_frames", "lower_precision", "quantize_int8",
+           "synthetic_frames"]
+
 log = logging.getLogger(__name__)
 
 #: Minimum label agreement with the FP32 graph on held-out frames (issue targets).
 MIN_AGREEMENT = {"int8": 0.99, "fp16": 0.995}
-#: Op types INT8 covers; everything else stays FP32.
-INT8_OPS = ["MatMul", "Gemm", "Conv", "ConvTranspose"]
 #: Op types FP16 keeps in FP32.
 FP16_KEEP = ["LayerNormalization", "Softmax", "ReduceMax", "ReduceSum", "ArgMax", "Exp", "Reciprocal", "Div", "Cast",
              "Resize"]
@@ -90,6 +105,8 @@ def labelled_frames(seg, directory: Path, limit: int | None = None) -> list[Fram
 @dataclass(frozen=True)
 class Agreement:
     per_frame: tuple[float, ...]
+    #: What the INT8 lowering did (method, search, kept nodes, latencies); None for FP16.
+    int8: Int8Report | None = field(default=None, compare=False)
 
     @property
     def mean(self) -> float:
@@ -119,58 +136,30 @@ def label_agreement(reference: Path, candidate: Path, frames: Sequence[Frame]) -
     return Agreement(tuple(out))
 
 
-def _head_and_logits_nodes(model: onnx.ModelProto) -> list[str]:
-    """Nodes that must stay FP32: the one producing ``logits`` (the last conv) and every
-    node downstream of it (the bicubic head)."""
-    graph = model.graph
-    keep = set()
-    logit_producers = [n for n in graph.node if contract.OUTPUT_LOGITS in n.output]
-    downstream = {contract.OUTPUT_LOGITS}
-    for n in graph.node:
-        if any(i in downstream for i in n.input):
-            downstream.update(n.output)
-            keep.add(n.name)
-    keep.update(n.name for n in logit_producers)
-    return sorted(keep)
+_head_and_logits_nodes = head_and_logits_nodes
 
 
-def quantize_int8(fp32_path: Path, out_path: Path, calibration: Sequence[Frame], symmetric: bool = False) -> Path:
-    """Static INT8 QDQ of an FP32 export, calibrated (min-max) on ``calibration``.
+def quantize_int8(fp32_path: Path, out_path: Path, calibration: Sequence[Frame], symmetric: bool = False,
+                  method: str = "minmax") -> Path:
+    """Static INT8 QDQ of an FP32 export, every quantisable node quantised, calibrated by
+    ``method`` (``"minmax"``, ``"percentile"`` or ``"entropy"``) on ``calibration``; no search.
 
     Weights are symmetric per-channel int8. Activations are uint8 with a zero point by
     default, the fast u8s8 path of ONNX Runtime's CPU kernels. With ``symmetric`` they are
     int8 with zero point 0, which TensorRT requires (slower on the CPU: measured 924 vs 761 ms
     a frame at 720x900 on the development machine, profiled).
     """
-    from onnxruntime.quantization import CalibrationDataReader, CalibrationMethod, QuantFormat, QuantType, quantize_static
+    import shutil
+    import tempfile
 
     if not calibration:
         raise ExportError("INT8 needs calibration frames")
-
-    class Reader(CalibrationDataReader):
-        def __init__(self) -> None:
-            self._it = iter(calibration)
-
-        def get_next(self):
-            frame = next(self._it, None)
-            return None if frame is None else {contract.INPUT_IMAGE: frame[0], contract.INPUT_MODALITIES: frame[1]}
-
-    model = onnx.load(str(fp32_path))
-    exclude = _head_and_logits_nodes(model)
-    del model
-    quantize_static(
-        str(fp32_path), str(out_path), Reader(),
-        quant_format=QuantFormat.QDQ,
-        op_types_to_quantize=INT8_OPS,
-        per_channel=True,
-        activation_type=QuantType.QInt8 if symmetric else QuantType.QUInt8,
-        weight_type=QuantType.QInt8,
-        nodes_to_exclude=exclude,
-        calibrate_method=CalibrationMethod.MinMax,
-        # Min-max calibration keeps only per-tensor ReduceMin/ReduceMax outputs per frame.
-        extra_options={"ActivationSymmetric": symmetric, "WeightSymmetric": True},
-    )
-    return out_path
+    work = Path(tempfile.mkdtemp(prefix=".int8.", dir=Path(out_path).parent))
+    try:
+        caches = calibrate(Path(fp32_path), calibration, [method], work)
+        return _quantize(Path(fp32_path), Path(out_path), method, caches[method], (), symmetric)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
 
 
 def convert_fp16(fp32_path: Path, out_path: Path) -> Path:
@@ -184,40 +173,60 @@ def convert_fp16(fp32_path: Path, out_path: Path) -> Path:
     return out_path
 
 
-def lower_precision(fp32_path: Path, out_path: Path, precision: str, *, height: int, width: int,
-                    int8_frames: Path | None = None, int8_symmetric: bool = False,
-                    min_agreement: float | None = None) -> Agreement:
-    """Write the ``precision`` ("int8" or "fp16") graph of a verified FP32 export and return
-    its label agreement with the FP32 graph on held-out frames.
-
-    Calibration frames: the user's labelled frames (``int8_frames``, a folder; the last quarter,
-    at least one, is held out), else eight synthetic scenes (four others are held out).
-
-    Raises:
-        ExportError: too few frames, or agreement below ``min_agreement`` (default
-            :data:`MIN_AGREEMENT`, the targets for the published architecture).
-    """
-    if precision not in MIN_AGREEMENT:
-        raise ExportError(f"precision must be fp32, int8 or fp16, got {precision!r}")
+def gate_frames(fp32_path: Path, height: int, width: int,
+                int8_frames: Path | None = None) -> tuple[list[Frame], list[Frame]]:
+    """(calibration, held-out) frames of the gate: the user's labelled frames (``int8_frames``,
+    a folder; the last quarter, at least one, held out), else eight synthetic scenes and four
+    others held out."""
     seg = frame_source(fp32_path, height, width)
     if int8_frames is not None:
         frames = labelled_frames(seg, int8_frames)
         if len(frames) < 2:
             raise ExportError(f"{int8_frames}: need at least 2 frames (calibration and held-out), found {len(frames)}")
         n_held = max(1, len(frames) // 4)
-        calib, held = frames[:-n_held], frames[-n_held:]
-    else:
-        calib, held = synthetic_frames(seg, range(8)), synthetic_frames(seg, range(100, 104))
-    del seg  # its session is not needed while quantising
+        return frames[:-n_held], frames[-n_held:]
+    return synthetic_frames(seg, range(8)), synthetic_frames(seg, range(100, 104))
+
+
+def lower_precision(fp32_path: Path, out_path: Path, precision: str, *, height: int, width: int,
+                    int8_frames: Path | None = None, int8_symmetric: bool = False,
+                    min_agreement: float | None = None, int8_calibration: str = "auto",
+                    int8_search: bool = True, int8_budget_s: float | None = None) -> Agreement:
+    """Write the ``precision`` ("int8" or "fp16") graph of a verified FP32 export and return
+    its label agreement with the FP32 graph on held-out frames (for INT8 with the search's
+    report, :attr:`Agreement.int8`).
+
+    Calibration frames: :func:`gate_frames`.
+
+    INT8 options (see :mod:`int8_search`): ``int8_calibration`` "minmax", "percentile",
+    "entropy" or "auto" (the best by agreement); ``int8_search``: keep the most sensitive
+    blocks in FP32 until the target holds; ``int8_budget_s``: seconds the method choice and
+    search may take.
+
+    Raises:
+        ExportError: too few frames, or agreement below ``min_agreement`` (default
+            :data:`MIN_AGREEMENT`, the targets for the published architecture); for INT8 the
+            one-line message names the methods tried, the search and the best agreement.
+    """
+    if precision not in MIN_AGREEMENT:
+        raise ExportError(f"precision must be fp32, int8 or fp16, got {precision!r}")
+    need = MIN_AGREEMENT[precision] if min_agreement is None else min_agreement
+    options = Int8Options(calibration=int8_calibration, search=int8_search, symmetric=int8_symmetric,
+                          budget_s=int8_budget_s) if precision == "int8" else None
+    calib, held = gate_frames(fp32_path, height, width, int8_frames)
+    report = None
     if precision == "int8":
-        quantize_int8(fp32_path, out_path, calib, symmetric=int8_symmetric)
+        report = search_int8(Path(fp32_path), Path(out_path), calib, held, need, options)
+        assert report.final is not None
+        agreement = Agreement(report.final.per_frame, int8=report)
     else:
         convert_fp16(fp32_path, out_path)
-    agreement = label_agreement(fp32_path, out_path, held)
+        agreement = label_agreement(fp32_path, out_path, held)
     log.info("%s label agreement with FP32 on %d held-out frames: mean %.4f, worst %.4f",
              precision, len(held), agreement.mean, agreement.worst)
-    need = MIN_AGREEMENT[precision] if min_agreement is None else min_agreement
     if agreement.mean < need:
+        if report is not None:
+            raise ExportError(report.refusal())
         raise ExportError(f"{precision} graph agrees with FP32 on {100 * agreement.mean:.2f} % of labels"
                           f" (held-out frames); at least {100 * need:.1f} % is required")
     return agreement

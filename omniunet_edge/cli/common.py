@@ -1,15 +1,118 @@
 """What every command-line tool of the project shares: the ``--device`` and ``--calibration``
-arguments and the logging set-up (one format, on stderr). The CLIs of the exporter and the
-benchmarks use it too."""
+arguments, argument types (:func:`positive_int`, :func:`positive_float`), the output-path
+check every writer runs before the slow work (:func:`check_output`), atomic writes
+(:func:`write_atomic`) and the logging set-up (one format, on stderr). The CLIs of the
+exporter and the benchmarks use it too."""
 
 from __future__ import annotations
 
 import argparse
 import logging
+import math
+import os
+import stat
 import sys
+import tempfile
+from collections.abc import Iterable
 from pathlib import Path
 
+from ..errors import InputError
 from ..providers import DEVICE_CHOICES
+
+#: Image files the CLIs write (OpenCV encoders that are always present).
+IMAGE_OUTPUTS = (".png", ".jpg", ".jpeg", ".bmp")
+
+
+def positive_int(text: str) -> int:
+    """argparse type: an integer >= 1 (``--limit 0`` is an error, not "no images")."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {value}")
+    return value
+
+
+def positive_float(text: str) -> float:
+    """argparse type: a finite number > 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}") from None
+    if not math.isfinite(value) or value <= 0:
+        raise argparse.ArgumentTypeError(f"must be a finite positive number, got {text!r}")
+    return value
+
+
+def check_output(path: Path, extensions: Iterable[str], what: str) -> Path:
+    """Refuse an output path that cannot be written, before any slow work: an extension not
+    in ``extensions``, a folder that does not exist or is not writable, or a path that exists
+    as something other than a regular file (a folder, a FIFO, a device).
+
+    Raises:
+        InputError: one line naming ``what`` (e.g. "--json") and the reason.
+    """
+    exts = tuple(extensions)
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix not in exts:
+        raise InputError(f"{what} {path}: unknown extension {suffix or '(none)'}; use {', '.join(exts)}")
+    folder = path.parent
+    if not folder.is_dir():
+        raise InputError(f"{what} {path}: folder {folder} does not exist")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise InputError(f"{what} {path}: folder {folder} is not writable")
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        return path
+    except OSError as exc:
+        raise InputError(f"{what} {path}: {exc.strerror or exc}") from None
+    if stat.S_ISDIR(st.st_mode):
+        raise InputError(f"{what} {path} is a folder")
+    if not stat.S_ISREG(st.st_mode):
+        raise InputError(f"{what} {path} exists and is not a regular file")
+    return path
+
+
+def check_distinct(outputs: dict[str, Path | None]) -> None:
+    """Refuse two outputs that name the same file (``-o m.png --figure m.png``)."""
+    seen: dict[str, str] = {}
+    for what, path in outputs.items():
+        if path is None:
+            continue
+        key = os.path.realpath(path)
+        if key in seen:
+            raise InputError(f"{seen[key]} and {what} both write {path}")
+        seen[key] = what
+
+
+def write_atomic(path: Path, data: bytes | str) -> Path:
+    """Write ``data`` to a temporary file beside ``path``, then rename it into place: a
+    failure leaves no partial file and an older file of that name untouched.
+
+    Raises:
+        InputError: the write failed (one line).
+    """
+    path = Path(path)
+    raw = data.encode() if isinstance(data, str) else data
+    tmp = None
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.fchmod(fd, 0o666 & ~umask)  # the mode a plain open() would give, not mkstemp's 0600
+        with os.fdopen(fd, "wb") as f:
+            f.write(raw)
+        os.replace(tmp, path)
+        tmp = None
+    except OSError as exc:
+        raise InputError(f"cannot write {path}: {exc.strerror or exc}") from None
+    finally:
+        if tmp is not None:
+            Path(tmp).unlink(missing_ok=True)
+    return path
 
 #: The loggers of the three packages.
 LOGGERS = ("omniunet_edge", "omniunet_export", "omniunet_bench")
@@ -26,12 +129,29 @@ def add_calibration(p: argparse.ArgumentParser) -> None:
 
 
 def setup_logging(level: int = logging.INFO) -> None:
-    """``LEVEL: message`` on stderr for the project's loggers; safe to call again."""
+    """``LEVEL: message`` on stderr for the project's loggers; safe to call again (the
+    handler follows ``sys.stderr`` as it is now, so an embedding process or a test that
+    swapped it gets the lines)."""
     for name in LOGGERS:
         logger = logging.getLogger(name)
         logger.setLevel(level)
-        if not any(getattr(h, "_omniunet", False) for h in logger.handlers):
-            handler = logging.StreamHandler(sys.stderr)
+        if not any(isinstance(h, _StderrHandler) for h in logger.handlers):
+            handler = _StderrHandler()
             handler.setFormatter(logging.Formatter("%(levelname)s: %(message)s"))
-            handler._omniunet = True  # type: ignore[attr-defined]
             logger.addHandler(handler)
+
+
+class _StderrHandler(logging.StreamHandler):
+    """A stream handler on ``sys.stderr`` as it is at each record, not as it was when the
+    handler was made."""
+
+    def __init__(self) -> None:
+        super().__init__(sys.stderr)
+
+    @property  # type: ignore[override]
+    def stream(self):
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, value) -> None:
+        pass

@@ -1,4 +1,11 @@
-"""``omniunet-eval``: an exported model against a labelled set. Thin over :mod:`omniunet_edge.eval`."""
+"""``omniunet-eval``: an exported model against a labelled set. Thin over :mod:`omniunet_edge.eval`.
+
+Fails closed: the output paths (``--json``, ``--csv``, ``--confusion``), the set's layout and
+its sensor folders are checked before the model is loaded; a sensor of ``--modalities``
+whose folder (``depths/``, ``thermals/``) the set lacks is refused, not silently left out.
+Every refusal is one line on stderr and exit status 1 (argument errors: 2). The report,
+text and JSON, names the sensors fed and how many images the network used each in.
+"""
 
 from __future__ import annotations
 
@@ -8,8 +15,8 @@ import sys
 from pathlib import Path
 
 from ..contract import MODALITIES
-from ..errors import OmniUnetError
-from .common import add_device, setup_logging
+from ..errors import InputError, OmniUnetError, one_line
+from .common import IMAGE_OUTPUTS, add_device, check_distinct, check_output, positive_int, setup_logging
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -22,30 +29,36 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", type=Path, required=True, help="folder in the labelled BASEPROD layout")
     p.add_argument("--split", type=Path, help="file of image ids, one a line (default: every image)")
     p.add_argument("--modalities", default="rgb,depth,thermal",
-                   help="sensors to feed, comma-separated (RUGD: rgb); default %(default)s")
+                   help="sensors to feed, comma-separated (RUGD: rgb); a sensor given here must have its"
+                   " folder in --data; default %(default)s")
     add_device(p)
-    p.add_argument("--limit", type=int, help="evaluate the first N images only")
-    p.add_argument("--json", type=Path, help="write every figure as JSON here")
-    p.add_argument("--csv", type=Path, help="write the per-class table as CSV here")
+    p.add_argument("--limit", type=positive_int, metavar="N", help="evaluate the first N images only (N >= 1)")
+    p.add_argument("--json", type=Path, help="write every figure as JSON here (.json)")
+    p.add_argument("--csv", type=Path, help="write the per-class table as CSV here (.csv)")
     p.add_argument("--confusion", type=Path, default=Path("confusion.png"),
-                   help="confusion-matrix PNG (default %(default)s)")
+                   help=f"confusion-matrix image ({', '.join(IMAGE_OUTPUTS)}; default %(default)s)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
 
+def parse_modalities(parser: argparse.ArgumentParser, text: str) -> tuple[str, ...]:
+    modalities = tuple(m.strip() for m in text.split(",") if m.strip())
+    unknown = set(modalities) - set(MODALITIES)
+    if unknown or "rgb" not in modalities or len(set(modalities)) != len(modalities):
+        parser.error(f"--modalities must include rgb and be among rgb, depth, thermal, each once; got {text!r}")
+    return tuple(m for m in MODALITIES if m in modalities)
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    modalities = parse_modalities(parser, args.modalities)
     setup_logging(logging.WARNING)
     from ..eval.metrics import evaluate
     from ..eval.report import format_report, write_outputs
+    from ..frames import LabelledSet
     from ..segmenter import Segmenter
 
-    modalities = tuple(m.strip() for m in args.modalities.split(",") if m.strip())
-    unknown = set(modalities) - set(MODALITIES)
-    if unknown or "rgb" not in modalities:
-        print(f"omniunet-eval: --modalities must include rgb and be among rgb, depth, thermal; got {args.modalities}",
-              file=sys.stderr)
-        return 2
     progress = None
     if not args.no_progress:
         from tqdm import tqdm
@@ -54,13 +67,27 @@ def main(argv: list[str] | None = None) -> int:
             return tqdm(ids, desc="omniunet-eval", unit="img", file=sys.stderr)
 
     try:
+        # Everything that can be refused without the model, before it is loaded.
+        if args.json is not None:
+            check_output(args.json, (".json",), "--json")
+        if args.csv is not None:
+            check_output(args.csv, (".csv",), "--csv")
+        check_output(args.confusion, IMAGE_OUTPUTS, "--confusion")
+        check_distinct({"--json": args.json, "--csv": args.csv, "--confusion": args.confusion})
+        ds = LabelledSet(args.data)
+        ds.ids(args.split)
+        missing = ds.missing_folders(modalities)
+        if missing:
+            keep = ",".join(m for m in modalities if f"{m}s/" not in missing)
+            raise InputError(f"{args.data} has no {' or '.join(missing)} folder for --modalities"
+                             f" {','.join(modalities)}; to score without it, give --modalities {keep}")
         seg = Segmenter(args.model, device=args.device)
         ev = evaluate(seg, args.data, split=args.split, modalities=modalities, limit=args.limit, progress=progress)
-        extra = {"model": str(args.model), "data": str(args.data), "modalities": list(modalities),
+        extra = {"model": str(args.model), "data": str(args.data), "model_modalities": list(seg.info.modalities),
                  "providers": seg.providers, "untrained": seg.info.untrained}
         write_outputs(ev, json_path=args.json, csv_path=args.csv, confusion_path=args.confusion, extra=extra)
-    except OmniUnetError as exc:
-        print(f"omniunet-eval: {exc}", file=sys.stderr)
+    except (OmniUnetError, OSError) as exc:  # OSError: a write below the library's own checks
+        print(f"omniunet-eval: {one_line(str(exc), 4000)}", file=sys.stderr)
         return 1
     print(format_report(ev))
     print(f"\nconfusion matrix: {args.confusion}" + (f"; JSON: {args.json}" if args.json else "")

@@ -2,6 +2,11 @@
 
 With no frames it runs on the built-in synthetic sample; with no model it uses a cached
 untrained export, made through ``omniunet-export`` when the export extra is installed.
+
+Fails closed: the output paths (``-o``, ``--figure``) are checked first (extension, folder,
+not the same file twice), then the calibration and the frames are read, and only then is the
+model loaded; every refusal is one line on stderr and exit status 1 (argument errors: 2).
+Images are written atomically.
 """
 
 from __future__ import annotations
@@ -16,14 +21,40 @@ import cv2
 import numpy as np
 
 from ..cache import ensure_untrained_model
-from ..errors import InputError, ModelError, OmniUnetError
+from ..eval.figure import stamp_untrained
+from ..replay.folder import class_fractions
+from ..errors import InputError, ModelError, OmniUnetError, one_line
 from ..frames import read_frame
-from .common import add_calibration, add_device, setup_logging
+from . import replay
+from .common import (
+    IMAGE_OUTPUTS,
+    add_calibration,
+    add_device,
+    check_distinct,
+    check_output,
+    positive_float,
+    setup_logging,
+    write_atomic,
+)
 
 log = logging.getLogger("omniunet_edge")
+#: What ``-o`` may be: a coloured map (image) or the arrays (``Segmentation.save``).
+MAP_OUTPUTS = (*IMAGE_OUTPUTS, ".npz")
+DEFAULT_OUTPUT = Path("terrain.png")
 
 
-def write_figure(seg, result, frames, registered: bool, mask: Path | None, out: Path) -> Path:
+def write_image(image: np.ndarray, out: Path) -> Path:
+    """An (H, W, 3) RGB uint8 image, encoded by its extension and written atomically."""
+    try:
+        ok, data = cv2.imencode(out.suffix.lower(), np.ascontiguousarray(image[..., ::-1]))
+    except cv2.error:  # no encoder for the extension (check_output refuses those first)
+        ok = False
+    if not ok:
+        raise InputError(f"cannot encode {out} as {out.suffix}")
+    return write_atomic(out, data.tobytes())
+
+
+def write_figure(seg, result, frames, registered: bool, mask: Path | None, out: Path, mark=lambda image: image) -> Path:
     """The side-by-side figure of one segmented frame (see :mod:`omniunet_edge.eval.figure`)."""
     from ..eval.figure import side_by_side
     from ..frames import read_mask
@@ -32,9 +63,7 @@ def write_figure(seg, result, frames, registered: bool, mask: Path | None, out: 
     if gt is not None and gt.shape != result.labels.shape:
         raise InputError(f"mask {mask} is {gt.shape[0]}x{gt.shape[1]}; the map is {result.labels.shape[0]}x{result.labels.shape[1]}")
     image = side_by_side(seg.prepare(*frames, registered=registered), result, gt)
-    if not cv2.imwrite(str(out), image[..., ::-1]):
-        raise InputError(f"cannot write {out}")
-    return out
+    return write_image(mark(image), out)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -50,27 +79,67 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--registered", action="store_true", help="frames are already registered and cropped (BASEPROD layout)")
     add_device(p)
     add_calibration(p)
-    p.add_argument("--depth-scale", type=float, default=0.001, help="metres per unit of uint16 depth (default %(default)s)")
-    p.add_argument("-o", "--output", type=Path, default=Path("terrain.png"), help="output image (default %(default)s)")
-    p.add_argument("--overlay", action="store_true", help="write the map blended over the RGB frame")
+    p.add_argument("--depth-scale", type=positive_float, default=0.001,
+                   help="metres per unit of uint16 depth (default %(default)s)")
+    p.add_argument("-o", "--output", type=Path,
+                   help=f"output: the coloured map ({', '.join(IMAGE_OUTPUTS)}) or its arrays (.npz), default"
+                   f" {DEFAULT_OUTPUT}; with --frames a folder, with --bag a bag")
+    p.add_argument("--overlay", action="store_true", help="write the map blended over the RGB frame (an image -o)")
     p.add_argument("--json", action="store_true", help="print the result summary as JSON")
     p.add_argument("--figure", type=Path, help="also write a side-by-side PNG: RGB, thermal, prediction (and --mask), legend")
     p.add_argument("--mask", type=Path, help="ground-truth mask for --figure (class-index or class-colour PNG)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar (--frames, --bag)")
+    replay.add_arguments(p)
     return p
 
 
+def check_outputs(args: argparse.Namespace) -> None:
+    """Every output path, before the calibration, the frames and the model are read."""
+    if replay.wanted(args):
+        replay.check_outputs(args)
+        return
+    args.output = args.output or DEFAULT_OUTPUT
+    check_output(args.output, IMAGE_OUTPUTS if args.overlay else MAP_OUTPUTS,
+                 "--overlay -o" if args.overlay else "-o")
+    if args.figure is not None:
+        check_output(args.figure, IMAGE_OUTPUTS, "--figure")
+    check_distinct({"-o": args.output, "--figure": args.figure})
+    if args.mask is not None and not (args.mask.exists() or args.mask.is_symlink()):
+        raise InputError(f"mask file {args.mask} does not exist")
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.mask is not None and args.figure is None:
+        parser.error("--mask is drawn in the --figure; give --figure too")
+    if args.registered and args.rgb is None and args.depth is None and args.thermal is None and not args.frames:
+        parser.error("--registered describes frames given with --rgb/--depth/--thermal; the synthetic sample is raw")
     setup_logging(logging.INFO)
     from ..calibration import Calibration
     from ..segmenter import Segmenter
 
     try:
+        check_outputs(args)
         calibration = Calibration.load(args.calibration) if args.calibration else None
+        if replay.wanted(args):
+            model = args.model or ensure_untrained_model()
+            seg = Segmenter(model, device=args.device, calibration=calibration, depth_scale=args.depth_scale)
+            if args.bag is not None and seg.calibration is None:
+                raise InputError(f"no calibration for a {seg.size[0]}x{seg.size[1]} model: a bag holds raw frames,"
+                                 " give --calibration FILE (a rig that crops to that size)")
+            return replay.run(args, seg, None if args.no_progress else _progress)
+        given = not (args.rgb is None and args.depth is None and args.thermal is None)
+        if given:
+            if args.rgb is None:
+                raise InputError("--rgb is required when frames are given")
+            rgb = read_frame(args.rgb, "rgb")
+            depth = read_frame(args.depth, "depth") if args.depth else None
+            thermal = read_frame(args.thermal, "thermal") if args.thermal else None
         model = args.model or ensure_untrained_model()
         seg = Segmenter(model, device=args.device, calibration=calibration, depth_scale=args.depth_scale)
         source = "files"
-        if args.rgb is None and args.depth is None and args.thermal is None:
+        if not given:
             from ..sample import SYNTHETIC_NOTE, synthetic_scene
 
             if seg.calibration is None:
@@ -78,25 +147,23 @@ def main(argv: list[str] | None = None) -> int:
             frames = synthetic_scene(seg.calibration)
             rgb, depth, thermal, source = frames.rgb, frames.depth, frames.thermal, SYNTHETIC_NOTE
             log.info("no frames given: using the %s", SYNTHETIC_NOTE)
-        else:
-            if args.rgb is None:
-                raise InputError("--rgb is required when frames are given")
-            rgb = read_frame(args.rgb, "rgb")
-            depth = read_frame(args.depth, "depth") if args.depth else None
-            thermal = read_frame(args.thermal, "thermal") if args.thermal else None
+        if not args.registered and seg.calibration is None:
+            raise InputError(f"no calibration for a {seg.size[0]}x{seg.size[1]} model: give --calibration FILE (a rig"
+                             " that crops to that size), or --registered for frames already registered and cropped")
         run = seg.segment_registered if args.registered else seg.segment
         result = run(rgb, depth, thermal)
+        mark = stamp_untrained if seg.info.untrained else (lambda image: image)
         if args.overlay:
             base = rgb if args.registered or seg.calibration is None else rgb[:, seg.calibration.crop[0]:seg.calibration.crop[1]]
-            image = result.overlay(np.ascontiguousarray(base))
-            if not cv2.imwrite(str(args.output), image[..., ::-1]):
-                raise InputError(f"cannot write {args.output}")
+            write_image(mark(result.overlay(np.ascontiguousarray(base))), args.output)
+        elif args.output.suffix.lower() != ".npz":
+            write_image(mark(result.colorize()), args.output)
         else:
             result.save(args.output)
         if args.figure:
-            write_figure(seg, result, (rgb, depth, thermal), args.registered, args.mask, args.figure)
-    except OmniUnetError as exc:
-        print(f"omniunet-segment: {exc}", file=sys.stderr)
+            write_figure(seg, result, (rgb, depth, thermal), args.registered, args.mask, args.figure, mark)
+    except (OmniUnetError, OSError) as exc:  # OSError: a write below the library's own checks
+        print(f"omniunet-segment: {one_line(str(exc), 4000)}", file=sys.stderr)
         return 1
     summary = {
         "output": str(args.output),
@@ -108,18 +175,23 @@ def main(argv: list[str] | None = None) -> int:
         "modalities": list(result.modalities),
         "flags": result.flags,
         "timings_ms": {k: round(v, 2) for k, v in result.timings.items()},
-        "class_fractions": {
-            c.name: round(float(np.mean(result.labels == c.index)), 4) for c in result.classes
-        },
+        "class_fractions": class_fractions(result),
     }
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
-        print(f"wrote {args.output} ({source}; modalities {', '.join(result.modalities)})")
+        untrained = "UNTRAINED model, random weights: the map is meaningless; " if seg.info.untrained else ""
+        print(f"wrote {args.output} ({untrained}{source}; modalities {', '.join(result.modalities)})")
         if result.flags:
             print("flags: " + ", ".join(f"{k}={v}" for k, v in result.flags.items()))
         print("timings ms: " + ", ".join(f"{k} {v:.1f}" for k, v in result.timings.items()))
     return 0
+
+
+def _progress(items):
+    from tqdm import tqdm
+
+    return tqdm(items, desc="omniunet-segment", unit="frame", file=sys.stderr)
 
 
 if __name__ == "__main__":

@@ -63,3 +63,24 @@ def side_by_side(norm: Normalised, result: Segmentation, ground_truth: NDArray |
     for p in panels[1:]:
         row = np.concatenate([row, gap, p], axis=1)
     return np.concatenate([row, _legend(result, row.shape[1], present)], axis=0)
+
+
+#: The stamp on every image an untrained model's output is drawn into.
+UNTRAINED_STAMP = "UNTRAINED MODEL: random weights, this map is meaningless"
+
+
+def stamp_untrained(image: NDArray[np.uint8]) -> NDArray[np.uint8]:
+    """A copy of an (H, W, 3) RGB image with a red banner across its top saying the model is
+    untrained, sized to the image (the text is shortened where the image is narrow)."""
+    out = np.ascontiguousarray(image).copy()
+    h, w = out.shape[:2]
+    text = UNTRAINED_STAMP
+    scale = max(0.3, min(1.0, w / 1100))
+    (tw, th), base = cv2.getTextSize(text, _FONT, scale, 1)
+    if tw > w - 8:
+        text = "UNTRAINED"
+        (tw, th), base = cv2.getTextSize(text, _FONT, scale, 1)
+    band = min(h, th + base + 8)
+    out[:band] = (200, 0, 0)
+    cv2.putText(out, text, (4, band - base - 3), _FONT, scale, (255, 255, 255), 1, cv2.LINE_AA)
+    return out

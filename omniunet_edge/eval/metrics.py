@@ -87,10 +87,17 @@ class Evaluation:
     classes: tuple[TerrainClass, ...]
     ids: list[str] = field(default_factory=list)
     confusions: list[NDArray[np.int64]] = field(default_factory=list)
+    #: The sensors fed to the model (None: not recorded).
+    modalities: tuple[str, ...] | None = None
+    #: Per sensor, the number of images where the network actually used it (a missing file,
+    #: a flagged frame or a model without its tokenizer switches it off).
+    modality_images: dict[str, int] = field(default_factory=dict)
 
-    def add(self, image_id: str, gt: NDArray, pred: NDArray) -> None:
+    def add(self, image_id: str, gt: NDArray, pred: NDArray, used: Iterable[str] | None = None) -> None:
         self.ids.append(image_id)
         self.confusions.append(confusion(gt, pred, len(self.classes)))
+        for m in used or ():
+            self.modality_images[m] = self.modality_images.get(m, 0) + 1
 
     @property
     def total_confusion(self) -> NDArray[np.int64]:
@@ -132,6 +139,9 @@ class Evaluation:
     def to_dict(self) -> dict:
         return {
             "images": len(self.ids),
+            **({"modalities": list(self.modalities),
+                "modality_images": {m: self.modality_images.get(m, 0) for m in self.modalities}}
+               if self.modalities is not None else {}),
             "ids": self.ids,
             "classes": [{"index": c.index, "name": c.name} for c in self.classes],
             "readings": {r: self.reading(r) for r in READINGS},
@@ -155,18 +165,29 @@ def evaluate(
             given as absent, so the model runs on the rest (RUGD: ``("rgb",)``).
         progress: wraps the id list (a progress bar).
 
+        limit: the first ``limit`` images (>= 1) only.
+
     Raises:
-        InputError: the layout, a file or a mask is wrong (the message names the id).
+        InputError: the layout, a file or a mask is wrong (the message names the id), a
+            sensor of ``modalities`` has no folder in the set (``depths/``, ``thermals/``),
+            or ``limit`` is below 1.
     """
+    modalities = tuple(modalities)
+    if limit is not None and (isinstance(limit, bool) or not isinstance(limit, int) or limit < 1):
+        raise InputError(f"limit must be a positive integer, got {limit!r}")
     ds = LabelledSet(Path(data))
     ids = ds.ids(split)[:limit]
-    ev = Evaluation(seg.info.classes)
+    missing = ds.missing_folders(modalities)
+    if missing:
+        raise InputError(f"{ds.root} has no {' or '.join(missing)} folder for the modalities {','.join(modalities)};"
+                         " leave the sensor out of the modalities to score without it")
+    ev = Evaluation(seg.info.classes, modalities=modalities)
     for i in (progress(ids) if progress else ids):
         try:
             frames = ds.frames(i, modalities)
             gt = read_mask(ds.mask(i), seg.info.classes)
             result = seg.segment_registered(*frames)
-            ev.add(i, gt, result.labels)
+            ev.add(i, gt, result.labels, result.modalities)
         except InputError as exc:
             raise InputError(f"image {i}: {exc}") from None
     return ev

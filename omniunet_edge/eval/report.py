@@ -1,10 +1,18 @@
 """The report of an evaluation: the text table beside the paper's figures, CSV, JSON and the
-confusion-matrix PNG (the figures themselves are :mod:`.metrics`')."""
+confusion-matrix PNG (the figures themselves are :mod:`.metrics`').
+
+The report names the sensors fed and how many images the network used each in, and says
+so when that is not the sensor set of the paper's table it is printed beside. Every file is
+written atomically (a temporary file renamed into place).
+"""
 
 from __future__ import annotations
 
 import csv
+import io
 import json
+import os
+import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -37,6 +45,31 @@ def paper_table(classes: Sequence[TerrainClass]) -> tuple[str, dict] | None:
     return None
 
 
+def modality_label(modalities: Sequence[str]) -> str:
+    """``("rgb", "depth", "thermal")`` -> ``"RGB-D-T"`` (the paper's notation)."""
+    short = {"rgb": "RGB", "depth": "D", "thermal": "T"}
+    return "-".join(short[m] for m in ("rgb", "depth", "thermal") if m in set(modalities))
+
+
+def modality_lines(ev: Evaluation, paper: dict | None) -> list[str]:
+    """What the report says about the sensors: fed, used per image, and any mismatch with
+    the paper's table."""
+    if ev.modalities is None:
+        return []
+    n = len(ev.ids)
+    used = ", ".join(f"{m} {ev.modality_images.get(m, 0)}/{n}" for m in ev.modalities)
+    lines = [(f"modalities fed: {modality_label(ev.modalities)} ({', '.join(ev.modalities)});"
+              f" used by the network, images: {used}")]
+    short = [m for m in ev.modalities if ev.modality_images.get(m, 0) < n]
+    if short:
+        lines.append("note: " + ", ".join(f"{m} was off in {n - ev.modality_images.get(m, 0)} of {n} images" for m in short)
+                     + " (missing file, flagged frame or no tokenizer in the model)")
+    if paper is not None and modality_label(ev.modalities) != paper["modalities"]:
+        lines.append(f"note: the paper's figures below are {paper['modalities']}; this run fed"
+                     f" {modality_label(ev.modalities)}, so they are not the same setting")
+    return lines
+
+
 def _pct(v: float | None) -> str:
     return "-" if v is None else f"{100 * v:6.2f}"
 
@@ -47,6 +80,7 @@ def format_report(ev: Evaluation) -> str:
     paper = paper_table(ev.classes)
     pname, pvals = paper if paper else (None, {})
     lines = [f"{len(ev.ids)} images" + (f"; paper: {pname}, {pvals['images']} images, {pvals['modalities']}" if paper else "")]
+    lines += modality_lines(ev, pvals if paper else None)
     for reading in READINGS:
         r = ev.reading(reading)
         lines.append("")
@@ -73,27 +107,77 @@ def format_report(ev: Evaluation) -> str:
     return "\n".join(lines)
 
 
-def write_csv(ev: Evaluation, path: Path) -> None:
+def csv_text(ev: Evaluation) -> str:
     """One row per reading and class: PA, IoU, Dice, precision, recall in percent, and the
     number of images the figure averages; then the totals."""
-    with path.open("w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["reading", "class", "index", *METRICS, "images"])
-        for reading in READINGS:
-            r = ev.reading(reading)
-            for c in ev.classes:
-                row = r["classes"].get(c.name)
-                if row is None:
-                    continue
-                w.writerow([reading, c.name, c.index,
-                            *("" if row[k] is None else f"{100 * row[k]:.4f}" for k in METRICS), row["images"]])
-            for key in ("total_pa", "total_pa_pooled", "mean_pa", "mean_iou"):
-                w.writerow([reading, key, "", "" if r[key] is None else f"{100 * r[key]:.4f}", "", "", "", "", ""])
+    f = io.StringIO(newline="")
+    w = csv.writer(f)
+    w.writerow(["reading", "class", "index", *METRICS, "images"])
+    for reading in READINGS:
+        r = ev.reading(reading)
+        for c in ev.classes:
+            row = r["classes"].get(c.name)
+            if row is None:
+                continue
+            w.writerow([reading, c.name, c.index,
+                        *("" if row[k] is None else f"{100 * row[k]:.4f}" for k in METRICS), row["images"]])
+        for key in ("total_pa", "total_pa_pooled", "mean_pa", "mean_iou"):
+            w.writerow([reading, key, "", "" if r[key] is None else f"{100 * r[key]:.4f}", "", "", "", "", ""])
+    return f.getvalue()
+
+
+def write_csv(ev: Evaluation, path: Path) -> None:
+    """:func:`csv_text` written atomically to ``path``."""
+    _write_atomic(Path(path), csv_text(ev).encode())
+
+
+def _write_atomic(path: Path, data: bytes) -> Path:
+    """Write to a temporary file in ``path``'s folder, then rename it into place.
+
+    Raises:
+        InputError: the folder does not exist, or the write failed.
+    """
+    if not path.parent.is_dir():
+        raise InputError(f"cannot write {path}: folder {path.parent} does not exist")
+    if path.is_dir():
+        raise InputError(f"cannot write {path}: it is a folder")
+    tmp = None
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.fchmod(fd, 0o666 & ~umask)
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+        tmp = None
+    except OSError as exc:
+        raise InputError(f"cannot write {path}: {exc.strerror or exc}") from None
+    finally:
+        if tmp is not None:
+            Path(tmp).unlink(missing_ok=True)
+    return path
 
 
 def confusion_png(ev: Evaluation, path: Path, cell: int = 44) -> Path:
     """The summed confusion matrix, each row normalised by its ground-truth pixels (so the
-    diagonal is each class's PA), as a labelled PNG."""
+    diagonal is each class's PA), as a labelled PNG (or the image type of ``path``'s
+    extension), written atomically."""
+    return _write_atomic(Path(path), _encode(confusion_image(ev, cell), Path(path)))
+
+
+def _encode(img: np.ndarray, path: Path) -> bytes:
+    try:
+        ok, data = cv2.imencode(path.suffix.lower(), img)
+    except cv2.error:  # no encoder for the extension
+        ok = False
+    if not ok:
+        raise InputError(f"cannot encode the confusion matrix as {path.suffix or '(no extension)'}: use .png")
+    return data.tobytes()
+
+
+def confusion_image(ev: Evaluation, cell: int = 44) -> np.ndarray:
+    """The labelled confusion-matrix image of :func:`confusion_png`, BGR uint8."""
     conf = ev.total_confusion.astype(np.float64)
     rows = conf.sum(axis=1, keepdims=True)
     norm = np.divide(conf, rows, out=np.zeros_like(conf), where=rows > 0)
@@ -116,16 +200,24 @@ def confusion_png(ev: Evaluation, path: Path, cell: int = 44) -> Path:
     cv2.putText(img, "rows: ground truth, columns: prediction (column = class index); % of the row",
                 (6, top + n * cell + 20), font, scale, (0, 0, 0), 1, cv2.LINE_AA)
     cv2.putText(img, f"confusion, {len(ev.ids)} images", (6, 18), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
-    if not cv2.imwrite(str(path), img):
-        raise InputError(f"cannot write {path}")
-    return path
+    return img
 
 
 def write_outputs(ev: Evaluation, *, json_path: Path | None = None, csv_path: Path | None = None,
                   confusion_path: Path | None = None, extra: dict | None = None) -> None:
+    """The JSON (``extra`` first, then :meth:`Evaluation.to_dict`), the CSV and the
+    confusion PNG, each written atomically. Every file's content is made before the first
+    is written, so a failure in the figures leaves no file behind.
+
+    Raises:
+        InputError: a folder is missing or a write failed.
+    """
+    files: list[tuple[Path, bytes]] = []
     if json_path:
-        json_path.write_text(json.dumps({**(extra or {}), **ev.to_dict()}, indent=2) + "\n")
+        files.append((Path(json_path), (json.dumps({**(extra or {}), **ev.to_dict()}, indent=2) + "\n").encode()))
     if csv_path:
-        write_csv(ev, csv_path)
+        files.append((Path(csv_path), csv_text(ev).encode()))
     if confusion_path:
-        confusion_png(ev, confusion_path)
+        files.append((Path(confusion_path), _encode(confusion_image(ev), Path(confusion_path))))
+    for path, data in files:
+        _write_atomic(path, data)

@@ -40,6 +40,19 @@ TOPIC_CONFIDENCE = "confidence"
 OUTPUT_TOPICS = (TOPIC_RAW, TOPIC_COLOURED, TOPIC_COST, TOPIC_CONFIDENCE)
 #: The node's input topics (relative names, remapped to the drivers' in the launch file).
 INPUT_TOPICS = {"rgb": "image", "depth": "depth", "thermal": "thermal"}
+#: The drivers' topics: realsense2_camera (4.x, align_depth on) and optris_drivers2. The
+#: launch file remaps the node's inputs to these; replay reads them from a bag.
+DRIVER_TOPICS = {
+    "rgb": "/camera/camera/color/image_raw",
+    "depth": "/camera/camera/aligned_depth_to_color/image_raw",
+    "thermal": "/thermal_image",
+}
+#: Topic of the node's diagnostic_msgs/DiagnosticArray, and the name of its status.
+TOPIC_DIAGNOSTICS = "/diagnostics"
+DIAGNOSTIC_NAME = "omniunet: segmentation"
+#: The synchroniser's window (s) and how long without thermal before colour + depth run alone.
+SYNC_SLOP_S = 0.05
+THERMAL_TIMEOUT_S = 1.0
 
 
 def image_to_array(msg) -> NDArray:
@@ -158,7 +171,8 @@ class Diagnostic:
 
 def diagnostic(result: Segmentation | None, stats: Mapping[str, Mapping[str, float]], error: str | None = None) -> Diagnostic:
     """Per-stage latency of the last frame and the rolling p50/p99, the modalities used,
-    the flags; WARN for a degraded or late frame, ERROR when the frame failed."""
+    the flags; WARN for a degraded or late frame, ERROR when the frame failed or the model's
+    output was invalid (the map is then unusable)."""
     values: list[tuple[str, str]] = []
     for stage, s in stats.items():
         if stage == "frames":
@@ -171,6 +185,8 @@ def diagnostic(result: Segmentation | None, stats: Mapping[str, Mapping[str, flo
     values = [(f"{k}_ms", f"{v:.2f}") for k, v in result.timings.items()] + values
     values.append(("modalities", ",".join(result.modalities)))
     values += [(f"flag_{k}", str(v)) for k, v in result.flags.items()]
+    if not result.usable:
+        return Diagnostic(2, "model output invalid: the map is unusable (void, maximum cost)", tuple(values))
     if result.late:
         return Diagnostic(1, f"late: {result.timings['total']:.0f} ms > deadline {result.deadline_ms:.0f} ms", tuple(values))
     if result.flags:

@@ -68,7 +68,7 @@ def install(bench, case: str, setattr=setattr):
     setattr(bench, "_model_info", lambda path: SimpleNamespace(
         precision=precision, height=720, width=900, untrained=True, modalities=("rgb", "depth", "thermal")))
     providers = ["CUDAExecutionProvider", "CPUExecutionProvider"] if gpu else ["CPUExecutionProvider"]
-    setattr(bench, "start_ours", lambda model, device, pipeline: FakeWorker(
+    setattr(bench, "start_ours", lambda model, device, pipeline, rig=None: FakeWorker(
         "ours", 100.0, 3.5, {"providers": providers, "node_assignment": {p: 2 for p in providers},
                              "peak_rss_mb": 512.5}))
     setattr(bench, "start_torch", lambda model, ckpt, extra_modality, device, name="torch": FakeWorker(

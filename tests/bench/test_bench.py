@@ -212,3 +212,34 @@ def test_no_projection_without_a_peak_for_the_precision():
     with pytest.raises(ValueError, match="no int8 peak"):
         roofline([], m, "int8")
     assert roofline([], Mode("m", fp32_tflops=0.2, memory_gbs=25.0, int8_tops=1.0), "int8").lower_bound_ms == 0
+
+
+def test_readme_pipeline_example_at_the_small_size(small_onnx, capsys):
+    """`omniunet-bench --device cpu --baseline torch --pipeline` on a 72x104 model: the
+    built-in small rig serves the pipeline (it used to end in two nested tracebacks)."""
+    rc = cli.main(["--device", "cpu", "--model", str(small_onnx), "--baseline", "torch", "--pipeline",
+                   "--iterations", "1", "--warmup", "0", "--settle", "0"])
+    out = capsys.readouterr().out
+    assert rc == 0 and "ours: Segmenter on raw frames (here)" in out
+
+
+def test_pipeline_without_a_rig_is_one_line(small_onnx, tmp_path, capsys):
+    with pytest.raises(BenchError, match=r"128x160 model needs --calibration FILE"):
+        bench.pipeline_rig(bench.Options(model=small_onnx, pipeline=True), (128, 160))
+    from omniunet_edge.calibration import MARTA
+
+    MARTA.save(tmp_path / "marta.json")
+    rc = cli.main(["--device", "cpu", "--model", str(small_onnx), "--pipeline", "--calibration",
+                   str(tmp_path / "marta.json"), "--iterations", "1", "--warmup", "0"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 1 and err[-1] == (f"omniunet-bench: --calibration {tmp_path / 'marta.json'} crops frames to"
+                                   " 720x900; the model takes 72x104")
+
+
+def test_worker_failure_is_one_line(tmp_path):
+    from omniunet_bench.workers import WorkerError, start_ours
+
+    (tmp_path / "junk.onnx").write_bytes(b"not a model")
+    with pytest.raises(WorkerError, match=r"^ours worker failed to start: .*ModelError: cannot load model") as e:
+        start_ours(tmp_path / "junk.onnx", "cpu", False)
+    assert "\n" not in str(e.value)

@@ -239,3 +239,17 @@ def test_export_onnx_calibration_keyword_is_a_deprecated_alias(tmp_path, small_s
     assert lowered == [tmp_path, tmp_path]
     with pytest.warns(DeprecationWarning), pytest.raises(TypeError, match="not both"):
         export_onnx(small_state_dict, tmp_path / "m.onnx", int8_frames=tmp_path, calibration=tmp_path)
+
+
+def test_export_says_what_it_is_doing(small_state_dict, tmp_path, caplog):
+    """A 20 s to 2 min export prints each phase as it starts, not only when it is done."""
+    import logging
+
+    from omniunet_export.exporter import export_onnx
+
+    with caplog.at_level(logging.INFO, logger="omniunet_export"):
+        export_onnx(small_state_dict, tmp_path / "m.onnx", height=64, width=64)
+    messages = [r.getMessage() for r in caplog.records]
+    starts = [next(i for i, m in enumerate(messages) if m.startswith(p)) for p in ("exporting the 64x64 graph",
+                                                                                 "exported 64x64 in", "verifying:")]
+    assert starts == sorted(starts)

@@ -166,3 +166,22 @@ def test_fixed_size_block_refuses_another_grid(small_model, torch):
     view = fixed_size_view(small_model, 72, 104)
     with pytest.raises(ValueError, match="fixed to a 18x26 token grid got 16x16"):
         view(torch.zeros(1, 5, 64, 64))
+
+
+def test_published_constructor_arguments(torch):
+    """OmniUnet(max_channels=5, n_classes=8) as in the published code builds the same network
+    as the config; 3 and 4 channels have the tokenizers the published code gives them."""
+    from omniunet_export.model import OmniUnet, OmniUnetConfig
+
+    small = dict(embed_dim=16, depths=(1, 1), num_heads=(1, 1))
+    assert OmniUnet(max_channels=5, n_classes=8).cfg == OmniUnetConfig()
+    assert OmniUnet(max_channels=3, n_classes=25).cfg.modalities == ("rgb",)
+    assert OmniUnet(max_channels=4, extra_modality="thermal").cfg.modalities == ("rgb", "thermal")
+    keys = set(OmniUnet(OmniUnetConfig(**small, modalities=("rgb", "depth"))).state_dict())
+    assert "trunk.add_patch_embed_0.proj.weight" in keys and not any("add_patch_embed_1" in k for k in keys)
+    with pytest.raises(ValueError, match="needs extra_modality"):
+        OmniUnet(max_channels=4)
+    with pytest.raises(ValueError, match="must be 3, 4 or 5"):
+        OmniUnet(max_channels=6)
+    with pytest.raises(ValueError, match="either an OmniUnetConfig"):
+        OmniUnet(OmniUnetConfig(), n_classes=8)

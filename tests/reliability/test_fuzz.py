@@ -7,8 +7,11 @@ Properties, for every generated frame:
 * a result has the model's shape and dtypes, and no NaN in confidence or cost map;
 * every degraded input is flagged (exact pixel counts where the fault is per pixel), and a
   sensor that is flagged missing is not among the modalities used;
-* a clean frame (layout changes only: non-contiguous, read-only, other float width) gives
-  the same map as the plain frame;
+* a clean frame (layout changes only: non-contiguous, read-only, other float width, other
+  byte order, a masked array with nothing masked, an ndarray subclass) gives the same map as
+  the plain frame;
+* a masked pixel is a missing one (counted exactly as NaN is), a masked RGB pixel is refused,
+  and frames in another unit (Kelvin, millimetres) are flagged;
 * afterwards the same Segmenter still gives the reference map for a good frame.
 """
 
@@ -30,6 +33,9 @@ from omniunet_edge.segmenter import Segmenter
 from ..conftest import SMALL_CALIBRATION, SMALL_SIZE
 from .conftest import log_event
 
+#: np.matrix frames are fuzzed on purpose (callers still pass them).
+pytestmark = pytest.mark.filterwarnings("ignore:the matrix subclass:PendingDeprecationWarning")
+
 # Faults per sensor. Each maps to what must come of it: "reject" (InputError), a set of
 # flags that must be present, or "clean" (the map equals the unfaulted frame's).
 RGB_FAULTS = {
@@ -37,6 +43,8 @@ RGB_FAULTS = {
     "gray": "reject", "empty": "reject", "none": "reject", "list": "reject", "int64": "reject",
     "constant": {"rgb_constant"}, "zero": {"rgb_constant"},
     "non_contiguous": "clean", "read_only": "clean", "fortran": "clean",
+    "masked_pixels": "reject", "all_masked": "reject", "memoryview": "reject",
+    "masked_none": "clean", "subclass": "clean",
 }
 DEPTH_FAULTS = {
     "missing": {"depth_absent"}, "wrong_shape": "reject", "transposed": "reject", "int32": "reject",
@@ -46,6 +54,9 @@ DEPTH_FAULTS = {
     "absurd_pixels": {"depth_frame_implausible_pixels"}, "constant": {"depth_frame_constant"},
     "zero": {"depth_frame_constant"},
     "non_contiguous": "clean", "read_only": "clean", "float32": "clean", "big_endian": "clean",
+    "masked_pixels": {"depth_frame_nonfinite_pixels"}, "all_masked": {"depth_frame_nonfinite_pixels"},
+    "millimetres": {"depth_likely_millimetres"}, "memoryview": "reject",
+    "masked_none": "clean", "matrix": "clean", "big_endian_uint16": "clean", "uint16": "clean",
 }
 THERMAL_FAULTS = {
     "missing": {"thermal_absent"}, "wrong_shape": "reject", "other_grid": "reject", "uint16": "reject",
@@ -55,6 +66,9 @@ THERMAL_FAULTS = {
     "below_absolute_zero": {"thermal_frame_implausible_pixels"}, "constant": {"thermal_frame_constant"},
     "zero": {"thermal_frame_constant"},
     "non_contiguous": "clean", "read_only": "clean", "float16_exact": "clean", "float32": "clean",
+    "masked_pixels": {"thermal_frame_nonfinite_pixels"}, "all_masked": {"thermal_frame_nonfinite_pixels"},
+    "kelvin": {"thermal_likely_kelvin"}, "memoryview": "reject", "list": "reject",
+    "masked_none": "clean", "matrix": "clean", "big_endian": "clean",
 }
 
 
@@ -84,7 +98,31 @@ def _layout(name, frame):
         return out
     if name == "fortran":
         return np.asfortranarray(frame)
+    if name == "masked_none":
+        return np.ma.masked_array(frame, mask=np.zeros(frame.shape, bool))
+    if name == "matrix":
+        return np.matrix(frame)
+    if name == "subclass":
+        return frame.view(Tagged)
     return None
+
+
+class Tagged(np.ndarray):
+    """An ndarray subclass whose arithmetic raises: a stage that gets one was not handed a plain array."""
+
+    def __array_ufunc__(self, *args, **kwargs):
+        raise RuntimeError("Tagged arrays do no arithmetic")
+
+
+def plain_copy(name, frame, base):
+    """The values of a clean frame as a plain, native, contiguous array of the base frame's
+    dtype (uint16 depth stays uint16: its values are raw units)."""
+    if frame is None:
+        return None
+    x = np.asarray(np.ma.getdata(frame)).view(np.ndarray)
+    if name == "depth" and x.dtype.kind == "u":
+        return np.ascontiguousarray(x.astype(np.uint16))
+    return np.ascontiguousarray(x).astype(base.dtype)
 
 
 def corrupt(name, frame, fault, rng, fraction, sizes):
@@ -109,7 +147,7 @@ def corrupt(name, frame, fault, rng, fraction, sizes):
         "int64": frame.astype(np.int64),
         "int32": frame.astype(np.int32),
         "int8": frame.astype(np.int8),
-        "uint16": frame.astype(np.uint16),
+        "uint16": (np.round(frame * 1000).astype(np.uint16) if name == "depth" else frame.astype(np.uint16)),
         "bool": frame > 0,
         "object": frame.astype(object),
         "complex": frame.astype(np.complex64),
@@ -122,11 +160,28 @@ def corrupt(name, frame, fault, rng, fraction, sizes):
     }
     if fault in simple:
         return simple[fault], None
+    made = {
+        "big_endian_uint16": lambda: np.round(f * 1000).astype(">u2"),  # millimetres, z16's own unit
+        "memoryview": lambda: memoryview(np.ascontiguousarray(frame)),
+        "millimetres": lambda: f * 1000.0,
+        "kelvin": lambda: f + 273.15,
+    }
+    if fault in made:
+        return made[fault](), None
     out = f.copy()
     if fault == "all_nan":
         out[:] = np.nan
         return out, out.size
+    if fault == "all_masked":
+        return np.ma.masked_all(frame.shape, frame.dtype), None if name == "rgb" else out.size
     where = _pixels(rng, (h, w), fraction)
+    if fault == "masked_pixels":
+        mask = np.zeros(frame.shape, bool)
+        mask[where] = True
+        data = frame.copy()
+        if name != "rgb":
+            data[where] = rng.choice([-1e6, 1e6, 0.0])  # what a driver leaves under its mask: ignored
+        return np.ma.masked_array(data, mask=mask), len(where[0])
     value = {"nan_pixels": np.nan, "inf_pixels": rng.choice([np.inf, -np.inf]), "negative_pixels": -2.5,
              "absurd_pixels": 1e30, "absurd_hot": 1e6, "below_absolute_zero": -300.0}[fault]
     out[where] = value
@@ -230,7 +285,7 @@ def run_case(seg, bases, tally, entry, scene, faults, invalid, seed, fraction):
         tally["flagged" if result.flags else "clean"] += 1
         if case.clean:
             # The same values in a plain layout and the base frame's dtype.
-            same = {k: np.ascontiguousarray(case.frames[k]).astype(base[k].dtype) for k in base}
+            same = {k: plain_copy(k, case.frames[k], base[k]) for k in base}
             plain = call(same["rgb"], same["depth"], same["thermal"])
             assert np.array_equal(result.labels, plain.labels)
             assert np.array_equal(result.confidence, plain.confidence)
@@ -272,7 +327,9 @@ def test_fuzz_registered_frames(seg, bases, tally, reference, scene, faults, inv
 
 @given(
     kind=st.sampled_from(["nan", "inf", "shape", "dtype", "modalities_nan", "modalities_rgb_off",
-                          "modalities_shape", "modalities_text", "none", "ok"]),
+                          "modalities_shape", "modalities_text", "none", "ok",
+                          "huge", "negative", "above_one", "masked", "modalities_huge", "modalities_above_one",
+                          "modalities_negative", "big_endian", "masked_none", "subclass", "modalities_half"]),
     seed=st.integers(0, 2**32 - 1),
 )
 def test_fuzz_tensor_input(seg, bases, tally, reference, kind, seed):
@@ -297,11 +354,29 @@ def test_fuzz_tensor_input(seg, bases, tally, reference, kind, seed):
         modalities = np.ones(4, np.float32)
     elif kind == "modalities_text":
         modalities = "all of them"
+    elif kind in ("huge", "negative", "above_one"):
+        value = {"huge": 3e38, "negative": -rng.uniform(1e-6, 1e6), "above_one": 1 + rng.uniform(1e-6, 1e6)}[kind]
+        image.reshape(-1)[rng.integers(image.size, size=rng.integers(1, 100))] = value
+    elif kind == "masked":
+        image = np.ma.masked_array(image, mask=rng.random(image.shape) < 0.01)
+    elif kind in ("modalities_huge", "modalities_above_one", "modalities_negative"):
+        modalities = np.ones(3, np.float32)
+        modalities[rng.integers(3)] = {"modalities_huge": 3e38, "modalities_above_one": 1.5,
+                                       "modalities_negative": -0.5}[kind]
+    layout = {"big_endian": lambda x: x.astype(">f4"), "masked_none": np.ma.masked_array,
+              "subclass": lambda x: x.view(Tagged)}.get(kind)
+    ok = kind in ("ok", "modalities_half") or layout is not None
+    if kind == "modalities_half":
+        modalities = np.array([1, 0.5, 0.5], np.float32)
     tally["frames"] += 1
-    tally["bad"] += kind != "ok"
-    if kind == "ok":
-        r = seg.segment_tensor(image)
+    tally["bad"] += not ok
+    if ok:
+        r = seg.segment_tensor(layout(image) if layout else image, modalities)
         assert np.all(np.isfinite(r.confidence)) and r.labels.shape == seg.size
+        assert r.usable and r.flags == {}
+        if layout is not None:
+            plain = seg.segment_tensor(image)
+            assert np.array_equal(r.labels, plain.labels) and np.array_equal(r.confidence, plain.confidence)
         tally["clean"] += 1
     else:
         with pytest.raises(InputError):

@@ -142,6 +142,12 @@ def test_messages_in_segmenter_out(seg):
     assert keys["flag_late"] == "1"
     err = rm.diagnostic(None, seg.stats(), error="RGB frame must be ...")
     assert err.level == 2 and err.message == "RGB frame must be ..."
+    from omniunet_edge.result import Segmentation
+
+    broken = Segmentation.unusable(SMALL_SIZE, result.classes, result.modalities, {}, bad_pixels=12)
+    bad = rm.diagnostic(broken, seg.stats())
+    assert bad.level == 2 and bad.message.startswith("model output invalid")
+    assert dict(bad.values)["flag_model_output_invalid"] == "12"
 
 
 def test_thermal_fallback_rule():

@@ -11,10 +11,10 @@ import zipfile
 import numpy as np
 import pytest
 
-from omniunet_edge.serve import client, protocol, server
 from omniunet_edge.errors import InputError
 from omniunet_edge.sample import synthetic_scene
 from omniunet_edge.segmenter import Segmenter
+from omniunet_edge.serve import client, protocol, server
 
 from ..conftest import SMALL_CALIBRATION
 

@@ -9,14 +9,16 @@ from launch.actions import DeclareLaunchArgument
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
+from omniunet_edge.ros.messages import DRIVER_TOPICS
+
 
 def generate_launch_description() -> LaunchDescription:
     params = Path(get_package_share_directory("omniunet_ros")) / "config" / "omniunet.yaml"
     args = [
         DeclareLaunchArgument("params_file", default_value=str(params)),
-        DeclareLaunchArgument("image", default_value="/camera/camera/color/image_raw"),
-        DeclareLaunchArgument("depth", default_value="/camera/camera/aligned_depth_to_color/image_raw"),
-        DeclareLaunchArgument("thermal", default_value="/thermal_image"),
+        DeclareLaunchArgument("image", default_value=DRIVER_TOPICS["rgb"]),
+        DeclareLaunchArgument("depth", default_value=DRIVER_TOPICS["depth"]),
+        DeclareLaunchArgument("thermal", default_value=DRIVER_TOPICS["thermal"]),
     ]
     node = Node(
         package="omniunet_ros",

@@ -28,9 +28,13 @@ from omniunet_edge.calibration import Calibration
 from omniunet_edge.errors import OmniUnetError
 from omniunet_edge.registration import REALSENSE_DEPTH_SCALE
 from omniunet_edge.ros.messages import (
+    DIAGNOSTIC_NAME,
     INPUT_TOPICS,
     OPTRIS_16BIT,
     OUTPUT_TOPICS,
+    SYNC_SLOP_S,
+    THERMAL_TIMEOUT_S,
+    TOPIC_DIAGNOSTICS,
     colour_frame,
     depth_frame,
     diagnostic,
@@ -49,7 +53,7 @@ class OmniUnetNode(Node):
             ("model", ""), ("device", "auto"), ("calibration_file", ""), ("deadline_ms", 0.0),
             ("depth_scale", REALSENSE_DEPTH_SCALE), ("thermal_scale", OPTRIS_16BIT[0]),
             ("thermal_offset", OPTRIS_16BIT[1]),
-            ("slop_s", 0.05), ("queue_size", 5), ("thermal_timeout_s", 1.0), ("void_cost", -1.0),
+            ("slop_s", SYNC_SLOP_S), ("queue_size", 5), ("thermal_timeout_s", THERMAL_TIMEOUT_S), ("void_cost", -1.0),
         )}
         if not p["model"]:
             raise OmniUnetError("parameter 'model' (path of the exported .onnx) is required")
@@ -63,7 +67,7 @@ class OmniUnetNode(Node):
         self.thermal_timeout = p["thermal_timeout_s"]
         self.last_triple: float | None = None
         self.pubs = {t: self.create_publisher(Image, t, 2) for t in OUTPUT_TOPICS}
-        self.diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.diag = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS, 10)
         colour, depth, thermal = (
             message_filters.Subscriber(self, Image, INPUT_TOPICS[m], qos_profile=qos_profile_sensor_data)
             for m in ("rgb", "depth", "thermal")
@@ -97,7 +101,7 @@ class OmniUnetNode(Node):
             self.get_logger().warn(f"late frame at {stamp_seconds(colour.header):.3f}: {result.timings['total']:.0f} ms")
 
     def publish_diagnostic(self, d, header) -> None:
-        status = DiagnosticStatus(level=bytes([d.level]), name="omniunet: segmentation", message=d.message,
+        status = DiagnosticStatus(level=bytes([d.level]), name=DIAGNOSTIC_NAME, message=d.message,
                                   hardware_id=self.seg.providers[0])
         status.values = [KeyValue(key=k, value=v) for k, v in d.values]
         arr = DiagnosticArray(status=[status])

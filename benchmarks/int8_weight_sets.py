@@ -1,0 +1,183 @@
+"""INT8 export with its mixed-precision search on weight sets nobody tuned it on.
+
+    .venv/bin/python benchmarks/int8_weight_sets.py [--height 720 --width 900] [--sets timm,kaiming,outlier]
+        [--seed 0] [--small] [--target 0.99] [--calibration auto] [--no-search] [--budget S] [--runs 5]
+        [--json OUT.json]
+
+For each weight set of :mod:`omniunet_export.weights` (the published architecture; ``--small``:
+the reduced test one, at the small rig's 72x104 unless a size is given) it writes the checkpoint
+the way a training script does (wrapped under ``state_dict``, keys ``module.``-prefixed), exports
+and verifies the FP32 graph as ``omniunet-export`` does, then makes the INT8 graph exactly as
+``omniunet-export --precision int8`` does (the gate's frames and target, the calibration choice
+and the search; what ``lower_precision`` would refuse is reported instead of raised), and prints
+and JSON-writes for each set:
+
+* label agreement with FP32 on the gate's held-out frames, mean and worst, fully quantised and
+  final, and whether the gate's target is met;
+* ms/frame of the FP32 and the final INT8 graph (``--runs`` interleaved runs, one process,
+  median);
+* the nodes kept in FP32, by group, and what each group costs;
+* export time (FP32 export + verification, and the INT8 lowering with its search) and peak RSS
+  (of calibration, and of the whole lowering).
+
+Peak RSS is the kernel's high-water mark (``VmHWM``), reset before each phase through
+``/proc/self/clear_refs``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _peak_reset() -> None:
+    try:
+        Path("/proc/self/clear_refs").write_text("5")
+    except OSError:
+        pass
+
+
+def _peak_mb() -> float:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def interleaved_ms(paths: dict[str, Path], frame, runs: int) -> dict[str, float]:
+    from omniunet_export.int8_search import latency_ms
+
+    return latency_ms(paths, frame, runs)
+
+
+def run_set(name: str, args, cfg, work: Path) -> dict[str, object]:
+    import torch
+    from omniunet_export import precision, weights
+    from omniunet_export.exporter import export_onnx
+    from omniunet_export.int8_search import Int8Options, search_int8
+
+    t0 = time.perf_counter()
+    sd = weights.weight_set(name, cfg, args.seed)
+    ckpt = work / f"{name}.pt"
+    torch.save({"state_dict": {f"module.{k}": v for k, v in sd.items()}}, ckpt)  # as a training script writes it
+    del sd
+    t_weights = time.perf_counter() - t0
+
+    fp32 = work / f"{name}_fp32.onnx"
+    _peak_reset()
+    t0 = time.perf_counter()
+    export_onnx(ckpt, fp32, height=args.height, width=args.width, verify=True)
+    t_fp32 = time.perf_counter() - t0
+    rss_fp32 = _peak_mb()
+
+    _peak_reset()
+    t0 = time.perf_counter()
+    calib, held = precision.gate_frames(fp32, args.height, args.width)
+    target = precision.MIN_AGREEMENT["int8"] if args.target is None else args.target
+    options = Int8Options(calibration=args.calibration, search=args.search, budget_s=args.budget)
+    int8 = work / f"{name}_int8.onnx"
+    report = search_int8(fp32, int8, calib, held, target, options)
+    t_int8 = time.perf_counter() - t0
+    rss_int8 = _peak_mb()
+
+    lat = interleaved_ms({"fp32": fp32, "int8": int8}, held[0], args.runs)
+    final, full = report.final, report.full
+    row = {
+        "set": name, "seed": args.seed, "architecture": "small" if args.small else "published",
+        "size": [args.height, args.width], "target": target, "met": report.met,
+        "refusal": None if report.met else report.refusal(),
+        "method": report.method, "methods": report.methods, "skipped": report.skipped,
+        "agreement_full": {"mean": full.mean, "worst": full.worst} if full else None,
+        "agreement": {"mean": final.mean, "worst": final.worst, "per_frame": list(final.per_frame)} if final else None,
+        "ms_per_frame": lat, "runs": args.runs,
+        "kept_fp32": report.to_dict()["kept"], "kept": report.describe(report.kept_nodes),
+        "kept_nodes": len(report.kept_nodes),
+        "n_groups": len(report.groups), "n_nodes": sum(len(v) for v in report.groups.values()),
+        "group_cost_ms": report.group_cost_ms, "search_latency_ms": report.latency_ms,
+        "export_s": {"weights": t_weights, "fp32_export_and_verify": t_fp32, "int8": t_int8,
+                     "total": t_fp32 + t_int8},
+        "int8_timings_s": report.timings_s, "simulated_runs": report.simulated_runs,
+        "real_trials": sum(not t.simulated for t in report.trials),
+        "peak_rss_mb": {"fp32_export": rss_fp32, "int8": rss_int8,
+                        "calibration": report.calibration_peak_rss_mb},
+        "ranking": report.ranking[:8],
+    }
+    fp32.unlink(missing_ok=True)
+    int8.unlink(missing_ok=True)
+    ckpt.unlink(missing_ok=True)
+    return row
+
+
+def line(r: dict) -> str:
+    a, f = r["agreement"], r["agreement_full"]
+    kept = r["kept"] or "none"
+    ms = r["ms_per_frame"]
+    return (f"{r['set']:8s} {r['method']:10s} agreement full {100 * f['mean']:.2f} % -> {100 * a['mean']:.2f} %"
+            f" (worst {100 * a['worst']:.2f} %) {'MET' if r['met'] else 'REFUSED'};"
+            f" ms/frame fp32 {ms['fp32']:.1f} int8 {ms['int8']:.1f};"
+            f" kept FP32 {len(r['kept_fp32'])}/{r['n_groups']} groups, {r['kept_nodes']}/{r['n_nodes']} nodes [{kept}];"
+            f" export {r['export_s']['total']:.0f} s (fp32 {r['export_s']['fp32_export_and_verify']:.0f} s,"
+            f" int8 {r['export_s']['int8']:.0f} s); peak RSS int8 {r['peak_rss_mb']['int8']:.0f} MB"
+            f" (calibration {max(r['peak_rss_mb']['calibration'].values(), default=float('nan')):.0f} MB)")
+
+
+def main(argv: list[str] | None = None) -> int:
+    from omniunet_export.int8_search import CALIBRATIONS
+    from omniunet_export.weights import WEIGHT_SETS
+
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--height", type=int, help="input height (default 720; 72 with --small)")
+    p.add_argument("--width", type=int, help="input width (default 900; 104 with --small)")
+    p.add_argument("--sets", default=",".join(WEIGHT_SETS), help="comma-separated weight sets (default %(default)s)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--small", action="store_true", help="the reduced test architecture instead of the published one")
+    p.add_argument("--target", type=float, help="label agreement to reach (default: the gate's, 0.99)")
+    p.add_argument("--calibration", choices=CALIBRATIONS, default="auto")
+    p.add_argument("--search", action=argparse.BooleanOptionalAction, default=True)
+    p.add_argument("--budget", type=float, help="seconds for the method choice and search (default: the export's)")
+    p.add_argument("--runs", type=int, default=5, help="interleaved latency runs per graph (default %(default)s)")
+    p.add_argument("--json", type=Path, help="write the rows here (default: benchmarks/results/int8_weight_sets_HxW.json)")
+    args = p.parse_args(argv)
+    sets = [s for s in args.sets.split(",") if s]
+    unknown = [s for s in sets if s not in WEIGHT_SETS]
+    if unknown:
+        p.error(f"unknown weight set(s) {', '.join(unknown)}; known: {', '.join(WEIGHT_SETS)}")
+    small = (72, 104)
+    args.height = args.height or (small[0] if args.small else 720)
+    args.width = args.width or (small[1] if args.small else 900)
+
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("%(asctime)s %(message)s", "%H:%M:%S"))
+    for name in ("omniunet_export", "omniunet_edge"):
+        lg = logging.getLogger(name)
+        lg.addHandler(handler)
+        lg.setLevel(logging.INFO)
+
+    from omniunet_export.model import OmniUnetConfig
+
+    from omniunet_edge.sample import SMALL_ARCHITECTURE
+
+    cfg = OmniUnetConfig(**SMALL_ARCHITECTURE) if args.small else OmniUnetConfig()
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="int8_sets.") as tmp:
+        for name in sets:
+            rows.append(run_set(name, args, cfg, Path(tmp)))
+            print(line(rows[-1]), flush=True)
+    out = args.json or ROOT / "benchmarks" / "results" / f"int8_weight_sets_{'small_' if args.small else ''}{args.height}x{args.width}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(rows, indent=1, default=lambda o: None if isinstance(o, float) and np.isnan(o) else str(o)))
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,113 @@
+"""What the check reads from an ONNX file without a session and without the ``onnx``
+package (the runtime install on a Jetson has neither torch nor onnx): the main graph's node
+names and op types, and the metadata (``metadata_props``). A minimal protobuf wire-format
+reader: initializers and other fields are skipped by length, not decoded.
+
+Field numbers from onnx.proto3: ModelProto.graph = 7, ModelProto.metadata_props = 14;
+GraphProto.node = 1; NodeProto.name = 3, NodeProto.op_type = 4; StringStringEntryProto
+key = 1, value = 2. What ran here: both readers on real exports, checked against the onnx
+package's own parse (tests/check/test_assignment.py).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+_MODEL_GRAPH, _MODEL_METADATA = 7, 14
+_GRAPH_NODE = 1
+_NODE_NAME, _NODE_OP = 3, 4
+_ENTRY_KEY, _ENTRY_VALUE = 1, 2
+
+
+def _varint(buf: memoryview, pos: int) -> tuple[int, int]:
+    result = shift = 0
+    while True:
+        if pos >= len(buf):
+            raise ValueError("truncated varint")
+        b = buf[pos]
+        pos += 1
+        result |= (b & 0x7F) << shift
+        if not b & 0x80:
+            return result, pos
+        shift += 7
+        if shift > 63:
+            raise ValueError("varint too long")
+
+
+def _fields(buf: memoryview):
+    """(field number, wire type, value) of one protobuf message; length-delimited values as
+    memoryviews (no copy), the others as ints (fixed-width ones as 0: never needed here)."""
+    pos = 0
+    while pos < len(buf):
+        key, pos = _varint(buf, pos)
+        number, wire = key >> 3, key & 7
+        if wire == 0:
+            value, pos = _varint(buf, pos)
+        elif wire == 1:
+            value, pos = 0, pos + 8
+        elif wire == 2:
+            size, pos = _varint(buf, pos)
+            if pos + size > len(buf):
+                raise ValueError("truncated field")
+            value, pos = buf[pos:pos + size], pos + size
+        elif wire == 5:
+            value, pos = 0, pos + 4
+        else:
+            raise ValueError(f"wire type {wire} is not in protobuf 3")
+        if pos > len(buf):
+            raise ValueError("truncated field")
+        yield number, wire, value
+
+
+def _text(value: memoryview) -> str:
+    return bytes(value).decode("utf-8", "replace")
+
+
+def _read(path: str | Path) -> memoryview:
+    return memoryview(Path(path).read_bytes())
+
+
+def graph_op_types(path: str | Path) -> dict[str, str]:
+    """Node name -> op type of the main graph (nodes without a name are left out).
+
+    Raises:
+        OSError: the file cannot be read.
+        ValueError: it is not a protobuf message.
+    """
+    out: dict[str, str] = {}
+    for number, wire, graph in _fields(_read(path)):
+        if number != _MODEL_GRAPH or wire != 2:
+            continue
+        for gnum, gwire, node in _fields(graph):
+            if gnum != _GRAPH_NODE or gwire != 2:
+                continue
+            name = op = ""
+            for nnum, nwire, value in _fields(node):
+                if nwire == 2 and nnum == _NODE_NAME:
+                    name = _text(value)
+                elif nwire == 2 and nnum == _NODE_OP:
+                    op = _text(value)
+            if name:
+                out[name] = op
+    return out
+
+
+def metadata(path: str | Path) -> dict[str, str]:
+    """The model's ``metadata_props`` as a dict.
+
+    Raises:
+        OSError: the file cannot be read.
+        ValueError: it is not a protobuf message.
+    """
+    out: dict[str, str] = {}
+    for number, wire, entry in _fields(_read(path)):
+        if number != _MODEL_METADATA or wire != 2:
+            continue
+        key = value = ""
+        for enum, ewire, v in _fields(entry):
+            if ewire == 2 and enum == _ENTRY_KEY:
+                key = _text(v)
+            elif ewire == 2 and enum == _ENTRY_VALUE:
+                value = _text(v)
+        out[key] = value
+    return out

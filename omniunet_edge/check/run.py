@@ -1,0 +1,366 @@
+"""The check itself: the model under test on the chosen provider against a CPU FP32
+reference, on the same normalised inputs, with one verdict.
+
+Polygraphy's ``polygraphy run --trt --onnxrt`` idea for this model, without Polygraphy:
+
+1. The model under test is loaded in a :class:`~omniunet_edge.segmenter.Segmenter` on
+   ``device`` (timed: the session build, where TensorRT builds or loads its engine). Its
+   ``session.run`` (the production path, IO binding on a GPU) gives labels and confidence.
+   ``ModelSession.run`` does not return the ``logits`` output, so a second
+   ``onnxruntime.InferenceSession`` on the same file, with the same providers and options
+   (:func:`provider_args`), gives them; on TensorRT it loads the engine the first session
+   built from the engine cache (same options, same cache key).
+2. The reference is ``reference`` (an FP32 export) or the model itself, in an
+   ``onnxruntime.InferenceSession`` on the CPU provider.
+3. Inputs: the built-in sample, the synthetic scenes of the model's rig with the seeds the
+   export gate holds out (:data:`SAMPLE_SEEDS`, as ``omniunet_export.precision``'s
+   ``synthetic_frames``; random fields of those seeds where the model has no rig), and the
+   user's frames (``frames``: the BASEPROD layout or raw rgb/, depth/, thermal/ folders,
+   :class:`~omniunet_edge.replay.folder.FrameFolder`), all made by ``Segmenter.prepare``.
+   Every session gets the same arrays.
+4. Figures per frame (:mod:`.compare`), node assignment (:mod:`.assignment`), warm latency
+   over ``iterations`` runs of the production path, memory, host (:mod:`.host`), then the
+   criteria (:mod:`.verdict`).
+
+What ran here (tests/check/): all of it on the CPU provider, on real FP32, FP16 and INT8
+exports of the reduced architecture and on a graph that outputs NaN. NOT RUN HERE (no GPU):
+the TensorRT and CUDA sessions; :func:`provider_args` for them is tested as data, and the
+TensorRT fallback logic on fake assignment data.
+"""
+
+from __future__ import annotations
+
+import inspect
+import logging
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+
+from .. import contract
+from ..calibration import Calibration
+from ..contract import ModelInfo, sha256_file
+from ..errors import InputError, ModelError, OmniUnetError, one_line
+from ..providers import CPU, CUDA, TENSORRT, CUDAConfig, TensorRTConfig, cuda_options, physical_cores, tensorrt_options
+from . import assignment as assign
+from .compare import FrameFigures, compare_frame, percentile, summarise
+from .host import detect_host, gpu_memory_mb, paper_figure, peak_rss_mb, versions
+from .onnxfile import graph_op_types, metadata
+from .verdict import MIN_AGREEMENT, CheckReport, judge
+
+log = logging.getLogger(__name__)
+
+#: The synthetic scenes the export gate holds out (omniunet_export.precision.lower_precision:
+#: ``synthetic_frames(seg, range(100, 104))``), so the sample's agreement is the gate's.
+SAMPLE_SEEDS = tuple(range(100, 104))
+DEFAULT_ITERATIONS = 20
+Input = tuple[str, str, np.ndarray, np.ndarray]  # (source, id, image (1, 5, H, W), modalities (3,))
+
+
+@dataclass(frozen=True)
+class CheckOptions:
+    model: Path
+    device: str = "auto"
+    reference: Path | None = None
+    frames: Path | None = None
+    frames_limit: int | None = None
+    iterations: int = DEFAULT_ITERATIONS
+    budget_ms: float | None = None
+    calibration: Path | None = None
+    threads: int | None = None
+
+
+# -- seams to the providers ----------------------------------------------------------------
+
+def provider_args(providers: list[str], model_path: Path, precision: str, *,
+                  tensorrt: TensorRTConfig | None = None, cuda: CUDAConfig | None = None,
+                  trt_version: str | None | Callable[[], str | None] = None) -> list[tuple[str, dict[str, str]]]:
+    """The (provider, options) list of a session on ``model_path`` that matches the
+    Segmenter's: the TensorRT options (:func:`providers.tensorrt_options`, with the model's
+    precision where that function takes one) and the CUDA options of the default configs.
+    Pure data; the TensorRT and CUDA entries are NOT RUN HERE, only built and tested."""
+    out = []
+    for p in providers:
+        if p == TENSORRT:
+            if trt_version is None:
+                from ..providers import tensorrt_version as trt_version
+            version = trt_version() if callable(trt_version) else trt_version
+            cfg = tensorrt or TensorRTConfig()
+            sha = sha256_file(model_path)
+            if "precision" in inspect.signature(tensorrt_options).parameters:
+                opts = tensorrt_options(cfg, sha, version, precision=precision)
+            else:
+                opts = tensorrt_options(cfg, sha, version)
+            out.append((p, opts))
+        elif p == CUDA:
+            out.append((p, cuda_options(cuda or CUDAConfig())))
+        else:
+            out.append((p, {}))
+    return out
+
+
+def open_session(path: Path, providers: list[tuple[str, dict[str, str]]], *, threads: int | None = None,
+                 profile_dir: Path | None = None):
+    """An ``onnxruntime.InferenceSession`` that records its node assignment (and, with
+    ``profile_dir``, profiles: the fallback source on an onnxruntime without the assignment
+    API). Raises ModelError in one line where onnxruntime refuses the file."""
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = threads or physical_cores()
+    so.log_severity_level = 3
+    so.add_session_config_entry("session.record_ep_graph_assignment_info", "1")
+    if profile_dir is not None:
+        so.enable_profiling = True
+        so.profile_file_prefix = str(profile_dir / "omniunet_check")
+    try:
+        return ort.InferenceSession(str(path), so, providers=providers)
+    except Exception as exc:  # onnxruntime raises its own unrelated types
+        raise ModelError(one_line(f"cannot load model {path}: {type(exc).__name__}: {exc}")) from None
+
+
+def has_assignment_api() -> bool:
+    import onnxruntime as ort
+
+    return hasattr(ort.InferenceSession, "get_provider_graph_assignment_info")
+
+
+# -- inputs ---------------------------------------------------------------------------------
+
+def rig_of(path: Path) -> Calibration | None:
+    """The built-in rig of the model's size (read from its metadata), where there is one."""
+    from ..sample import rig_for
+
+    try:
+        info = ModelInfo.from_metadata(metadata(path))
+    except (OSError, ValueError, ModelError):
+        return None  # the Segmenter says what is wrong with the file
+    return rig_for((info.height, info.width))
+
+
+def sample_inputs(seg) -> list[Input]:
+    """The built-in sample: the synthetic scenes of :data:`SAMPLE_SEEDS` through
+    ``seg.prepare`` (random fields of the same seeds where ``seg`` has no rig), the export
+    gate's held-out frames."""
+    from ..sample import synthetic_scene
+
+    out = []
+    for seed in SAMPLE_SEEDS:
+        if seg.calibration is None:
+            rng = np.random.default_rng(seed)
+            out.append(("sample", f"random-{seed}", rng.random((1, 5, *seg.size), dtype=np.float32),
+                        np.ones(3, np.float32)))
+            continue
+        s = synthetic_scene(seg.calibration, seed=seed)
+        norm = seg.prepare(s.rgb, s.depth, s.thermal)
+        out.append(("sample", f"synthetic-{seed}", norm.image, norm.modalities))
+    return out
+
+
+def folder_inputs(seg, root: Path, limit: int | None = None) -> tuple[list[Input], list[dict], bool]:
+    """The user's frames: (inputs, skipped frames with their reason, registered layout?).
+
+    Raises:
+        InputError: not a folder of either layout, or no frames.
+        ModelError: raw frames and no calibration for the model's size.
+    """
+    from ..replay.folder import FrameFolder
+
+    folder = FrameFolder.open(root)
+    inputs, skipped = [], []
+    for i in folder.ids()[:limit]:
+        try:
+            rgb, depth, thermal = folder.frames(i)
+            norm = seg.prepare(rgb, depth, thermal, registered=folder.registered)
+        except InputError as exc:
+            skipped.append({"id": i, "reason": one_line(str(exc), 300)})
+            continue
+        inputs.append(("frames", i, norm.image, norm.modalities))
+    return inputs, skipped, folder.registered
+
+
+# -- the check ------------------------------------------------------------------------------
+
+def _feeds(image: np.ndarray, mods: np.ndarray) -> dict[str, np.ndarray]:
+    return {contract.INPUT_IMAGE: image, contract.INPUT_MODALITIES: mods}
+
+
+def _run(session, names: list[str], image: np.ndarray, mods: np.ndarray, what: str) -> list[np.ndarray]:
+    try:
+        return session.run(names, _feeds(image, mods))
+    except Exception as exc:  # onnxruntime's own types
+        raise OmniUnetError(one_line(f"{what}: inference failed: {type(exc).__name__}: {exc}")) from None
+
+
+def _model_dict(path: Path, info: ModelInfo) -> dict:
+    return {"path": str(path), "sha256": sha256_file(path), "bytes": path.stat().st_size,
+            "precision": info.precision, "size": [info.height, info.width],
+            "classes": [c.name for c in info.classes], "modalities": list(info.modalities),
+            "untrained": info.untrained, "exporter": info.exporter, "opset": info.opset,
+            "checkpoint_sha256": info.checkpoint_sha256, "contract_version": info.contract_version,
+            "crop": None if info.crop is None else list(info.crop)}
+
+
+def _agreement(frames: list[FrameFigures]) -> tuple[float | None, float | None]:
+    a = [f.agreement for f in frames]
+    return (float(np.mean(a)), float(np.min(a))) if a else (None, None)
+
+
+def run_check(opts: CheckOptions, *, host_root: Path = Path("/")) -> CheckReport:
+    """Run the check. Raises OmniUnetError (one line) for a file or folder that cannot be
+    used; a model that runs but misbehaves gives a report whose verdict is ``not fit``."""
+    from ..segmenter import Segmenter
+
+    notes: list[str] = []
+    cal = Calibration.load(opts.calibration) if opts.calibration else rig_of(Path(opts.model))
+    t0 = time.perf_counter()
+    seg = Segmenter(opts.model, device=opts.device, calibration=cal, threads=opts.threads)
+    session_build_ms = (time.perf_counter() - t0) * 1e3
+    info, path = seg.info, Path(seg.model_path)
+    primary = seg.providers[0]
+    if info.untrained:
+        notes.append("UNTRAINED export (random weights): its maps are meaningless; the numerics are still checked")
+
+    # The logits session: same file, same providers and options.
+    # onnxruntime < 1.24 (the Jetson's 1.20) lacks the assignment API: profile instead. That
+    # branch is NOT RUN HERE (the pinned 1.32 has the API); its reader is tested on a real trace.
+    use_api = has_assignment_api()
+    profile_dir = None if use_api or primary == CPU else Path(tempfile.mkdtemp(prefix="omniunet-check-"))
+    args = provider_args(seg.providers, path, info.precision)
+    t0 = time.perf_counter()
+    under = open_session(path, args, threads=opts.threads, profile_dir=profile_dir)
+    logits_build_ms = (time.perf_counter() - t0) * 1e3
+    if under.get_providers()[0] != primary:
+        notes.append(f"the logits session runs on {under.get_providers()[0]}, the Segmenter on {primary}")
+
+    ref_path = Path(opts.reference) if opts.reference is not None else path
+    if not ref_path.is_file():
+        raise ModelError(f"reference model {ref_path} does not exist" if not ref_path.exists()
+                         else f"reference path {ref_path} is not a regular file")
+    ref = open_session(ref_path, [(CPU, {})], threads=opts.threads)
+    ref_info = ModelInfo.from_metadata(ref.get_modelmeta().custom_metadata_map)
+    if (ref_info.height, ref_info.width, ref_info.n_classes) != (info.height, info.width, info.n_classes):
+        raise ModelError(f"reference {ref_path.name} is {ref_info.height}x{ref_info.width} with {ref_info.n_classes}"
+                         f" classes; the model {info.height}x{info.width} with {info.n_classes}")
+    if ref_info.precision != "fp32":
+        notes.append(f"the reference is {ref_info.precision}, not FP32: the thresholds assume an FP32 reference")
+    if ref_info.modalities != info.modalities or ref_info.normalisation != info.normalisation:
+        notes.append("the reference has other sensors or normalisation metadata; it gets the model's inputs")
+
+    inputs = sample_inputs(seg)
+    skipped: list[dict] = []
+    registered = False
+    if opts.frames is not None:
+        user, skipped, registered = folder_inputs(seg, Path(opts.frames), opts.frames_limit)
+        inputs += user
+        if not user:
+            notes.append(f"none of the frames in {opts.frames} could be used")
+
+    names = [c.name for c in info.classes]
+    frames: list[FrameFigures] = []
+    first_run_ms = None
+    for source, fid, image, mods in inputs:
+        t0 = time.perf_counter()
+        labels, conf = seg.session.run(image, mods)
+        ms = (time.perf_counter() - t0) * 1e3
+        first_run_ms = ms if first_run_ms is None else first_run_ms
+        fault = seg.session.output_fault(labels, conf)
+        (logits,) = _run(under, [contract.OUTPUT_LOGITS], image, mods, "logits session")
+        r_logits, r_labels, r_conf = _run(ref, list(contract.OUTPUT_NAMES), image, mods, "reference")
+        fig = compare_frame(source, fid, info.n_classes, ref_labels=r_labels, ref_conf=r_conf, ref_logits=r_logits,
+                            labels=labels, conf=conf, logits=logits)
+        fig.contract_fault = fault.reason if fault is not None else None
+        fig.infer_ms = ms
+        frames.append(fig)
+
+    # Node assignment: counts from the Segmenter's session, nodes from the logits session.
+    counts = seg.node_assignment()
+    detail = assign.session_assignment(under)
+    if detail is None and profile_dir is not None:
+        try:
+            detail = assign.read_profile(under.end_profiling())
+        except (OSError, ValueError) as exc:
+            notes.append(f"profiling trace unreadable: {one_line(str(exc), 200)}")
+    if detail is None:
+        detail = assign.Assignment("unavailable", note="this onnxruntime does not say which provider ran which node")
+    if profile_dir is not None:
+        for f in profile_dir.glob("*"):
+            f.unlink(missing_ok=True)
+        profile_dir.rmdir()
+    try:
+        graph_ops = graph_op_types(path)
+    except (OSError, ValueError):
+        graph_ops = {}
+    fb = assign.fallback(detail, primary, graph_ops) if detail.known else None
+    node_assignment = {"counts": counts, "counts_source": "ModelSession.node_assignment",
+                       "detail_counts": detail.counts, "detail_source": detail.source, "note": detail.note,
+                       "graph_nodes": len(graph_ops), "primary": primary,
+                       "fallback": fb.to_dict() if fb is not None else None}
+
+    # Warm latency of the production path.
+    times = []
+    for k in range(opts.iterations):
+        _, _, image, mods = inputs[k % len(inputs)]
+        t0 = time.perf_counter()
+        seg.session.run(image, mods)
+        times.append((time.perf_counter() - t0) * 1e3)
+    host = detect_host(host_root)
+    paper = paper_figure(host, seg.size)
+    p50 = percentile(times, 50)
+    if paper is not None and paper["comparable"] and p50:
+        paper["speedup_p50"] = paper["paper_ms"] / p50
+    timing = {"session_build_ms": session_build_ms, "logits_session_build_ms": logits_build_ms,
+              "first_run_ms": first_run_ms, "iterations": opts.iterations,
+              "warm_p50_ms": p50, "warm_p99_ms": percentile(times, 99),
+              "warm_mean_ms": float(np.mean(times)) if times else None, "warm_max_ms": max(times) if times else None,
+              "what": "ModelSession.run (network only: resize and argmax are in the graph), after one pass over"
+                      " the frames", "paper": paper}
+    gpu_mb, gpu_note = gpu_memory_mb()
+    memory = {"peak_rss_mb": peak_rss_mb(), "gpu_mb": gpu_mb, "gpu_note": gpu_note,
+              "what": "this process: the model under test, its logits session and the CPU reference"}
+
+    summary = summarise(frames, names)
+    mean, worst = _agreement([f for f in frames if f.source == "sample"])
+    summary["gate_comparable"] = {
+        "what": f"synthetic scenes {SAMPLE_SEEDS[0]}-{SAMPLE_SEEDS[-1]}, the export gate's held-out frames"
+                " without --int8-frames", "frames": len(SAMPLE_SEEDS), "mean": mean, "worst": worst}
+    user = [f for f in frames if f.source == "frames"]
+    if registered and user:
+        held = user[-max(1, len(user) // 4):]
+        mean, worst = _agreement(held)
+        summary["gate_comparable_frames"] = {
+            "what": "the last quarter of --frames in id order, the frames the export gate holds out of"
+                    " --int8-frames DIR (the same folder, no --frames-limit)", "frames": len(held),
+            "ids": [f.id for f in held], "mean": mean, "worst": worst}
+
+    trt_fp16 = TensorRTConfig().fp16
+    criteria = judge(summary, precision=info.precision, primary=primary,
+                     fallback=fb.to_dict() if fb is not None else None, fallback_known=fb is not None,
+                     latency_p99_ms=timing["warm_p99_ms"], budget_ms=opts.budget_ms, trt_fp16=trt_fp16)
+    import onnxruntime as ort
+
+    return CheckReport(
+        model=_model_dict(path, info),
+        reference={**_model_dict(ref_path, ref_info), "same_file": opts.reference is None, "provider": CPU},
+        device=opts.device,
+        providers={"session": seg.providers, "logits_session": list(under.get_providers()),
+                   "available": list(ort.get_available_providers()),
+                   "options": {p: o for p, o in args}, "tensorrt_fp16": trt_fp16},
+        node_assignment=node_assignment, frames=frames, summary=summary, timing=timing, memory=memory,
+        host=host, versions=versions(), criteria=criteria, frames_skipped=skipped, notes=notes,
+        created=datetime.now(timezone.utc).isoformat(timespec="seconds"),
+    )
+
+
+def write_report(report: CheckReport, path: Path) -> None:
+    from ..cli.common import write_atomic
+
+    write_atomic(path, report.to_json())
+
+
+__all__ = ["DEFAULT_ITERATIONS", "MIN_AGREEMENT", "SAMPLE_SEEDS", "CheckOptions", "folder_inputs", "open_session",
+           "provider_args", "run_check", "sample_inputs", "write_report"]

@@ -1,0 +1,54 @@
+"""omniunet-bench --peer: OpenVINO beside ours on the same file, or one line where absent."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+
+import pytest
+
+from omniunet_bench import bench, cli, peers
+from omniunet_bench.host import Host
+from omniunet_bench.profiles import load_profile
+from omniunet_bench.records import BenchRecord
+
+
+def test_skip_path_is_one_line(small_onnx, monkeypatch, capsys, tmp_path):
+    monkeypatch.setattr(peers.importlib.util, "find_spec", lambda name: None if name == "openvino" else object())
+    out = tmp_path / "r.json"
+    rc = cli.main(["--device", "cpu", "--model", str(small_onnx), "--peer", "openvino", "--iterations", "1",
+                   "--warmup", "0", "--settle", "0", "--json", str(out)])
+    err = capsys.readouterr()
+    assert rc == 0
+    assert ("omniunet-bench: peer openvino skipped: OpenVINO is not installed (pip install 'omniunet-edge[peers]')"
+            in err.err.splitlines())
+    rec = BenchRecord.from_json(out.read_text())
+    assert rec.peers[0].skipped.startswith("OpenVINO is not installed") and rec.peers[0].stats is None
+    assert rec.protocol.interleaved == ("ours",)
+    assert BenchRecord.from_json(rec.to_json()) == rec
+
+
+def test_records_without_peers_are_unchanged():
+    """The key is only written when there are peers: old records round-trip byte for byte."""
+    from pathlib import Path
+
+    for path in sorted((Path(bench.__file__).parent.parent / "results").glob("*.json")):
+        text = path.read_text()
+        assert "peers" not in json.loads(text) and BenchRecord.from_json(text).to_json() == text
+
+
+def test_unknown_peer():
+    assert not peers.peer_status("tvm").available and "unknown peer" in peers.peer_status("tvm").reason
+
+
+@pytest.mark.skipif(importlib.util.find_spec("openvino") is None, reason="OpenVINO is not installed here")
+def test_openvino_beside_ours(small_onnx):
+    opts = bench.Options(model=small_onnx, iterations=2, warmup=1, settle_s=0.0, peers=("openvino-f32", "openvino"))
+    rec = bench.run_benchmark(load_profile("cpu"), Host("test CPU", 2), opts, ["--device", "cpu"])
+    assert rec.protocol.interleaved == ("ours", "openvino-f32", "openvino")
+    f32, default = rec.peers
+    # untrained weights leave near-ties, so a few labels flip between two FP32 engines
+    assert f32.precision == "f32" and f32.label_agreement > 0.9 and f32.stats.n == 2
+    assert 0.0 < default.label_agreement <= 1.0 and default.ours_over_peer_median_pair > 0
+    text = bench.format_table(rec)
+    assert "peer: openvino-f32 (here)" in text and "label agreement with ours" in text

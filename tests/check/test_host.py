@@ -1,0 +1,73 @@
+"""Host, the paper's figure and memory, on fake device trees and nvidia-smi text (no Jetson
+or GPU here); with and without the benchmark package."""
+
+from __future__ import annotations
+
+import sys
+
+import pytest
+
+from omniunet_edge.check import host
+
+
+def fake_root(tmp_path, model: str | None, cpu="Cortex"):
+    (tmp_path / "proc").mkdir()
+    (tmp_path / "proc" / "cpuinfo").write_text(f"processor\t: 0\nmodel name\t: {cpu}\nprocessor\t: 1\n")
+    if model is not None:
+        (tmp_path / "proc" / "device-tree").mkdir()
+        (tmp_path / "proc" / "device-tree" / "model").write_bytes(model.encode() + b"\x00")
+    return tmp_path
+
+
+@pytest.mark.parametrize("use_bench", [True, False])
+def test_jetson_orin_nano_gets_the_papers_673_ms(tmp_path, use_bench):
+    root = fake_root(tmp_path, "NVIDIA Jetson Orin Nano Engineering Reference Developer Kit Super")
+    h = host.detect_host(root, gpu_name=lambda: None, use_bench=use_bench)
+    assert h["jetson_model"].startswith("NVIDIA Jetson Orin Nano") and h["gpu_name"] is None
+    assert h["detected_by"] == ("omniunet_bench.host" if use_bench else "omniunet_edge.check.host")
+    paper = host.paper_figure(h, (720, 900), host.paper_profiles(use_bench))
+    assert paper["profile"] == "orin" and paper["paper_ms"] == 673.0 and paper["comparable"]
+    small = host.paper_figure(h, (72, 104), host.paper_profiles(use_bench))
+    assert not small["comparable"] and "not comparable" in small["note"]
+
+
+@pytest.mark.parametrize("use_bench", [True, False])
+def test_rtx_2070_gets_137_5_ms_and_others_none(tmp_path, use_bench):
+    root = fake_root(tmp_path, None, cpu="Intel(R) Core(TM) i7")
+    h = host.detect_host(root, gpu_name="NVIDIA GeForce RTX 2070", use_bench=use_bench)
+    assert h["gpu_name"] == "NVIDIA GeForce RTX 2070" and h["cpu_model"] == "Intel(R) Core(TM) i7"
+    assert host.paper_figure(h, (720, 900), host.paper_profiles(use_bench))["paper_ms"] == 137.5
+    other = host.detect_host(root, gpu_name=lambda: None, use_bench=use_bench)
+    assert host.paper_figure(other, (720, 900)) is None
+
+
+def test_built_in_figures_are_the_benchmark_profiles():
+    pytest.importorskip("omniunet_bench")
+    assert host.paper_profiles(use_bench=True) == host.PAPER
+
+
+def test_without_the_benchmark_package(tmp_path, monkeypatch):
+    """The runtime install (a Jetson) has no omniunet_bench: the check's own reader is used."""
+    monkeypatch.setitem(sys.modules, "omniunet_bench.host", None)
+    monkeypatch.setitem(sys.modules, "omniunet_bench.profiles", None)
+    root = fake_root(tmp_path, "NVIDIA Jetson Orin Nano Developer Kit")
+    h = host.detect_host(root, gpu_name=lambda: None)
+    assert h["detected_by"] == "omniunet_edge.check.host" and "Orin Nano" in h["jetson_model"]
+    assert host.paper_profiles() == host.PAPER
+
+
+def test_nvidia_smi_text():
+    assert host.gpu_name_from_smi("NVIDIA GeForce RTX 2070\n") == "NVIDIA GeForce RTX 2070"
+    assert host.gpu_name_from_smi("") is None and host.gpu_name_from_smi(None) is None
+    text = "1234, 812\n999, 100\n1234, 16\ngarbage\n"
+    assert host.gpu_memory_from_smi(text, 1234) == 828.0
+    assert host.gpu_memory_from_smi(text, 42) is None
+    assert host.gpu_memory_from_smi(None, 1234) is None
+
+
+def test_this_machine():
+    assert host.peak_rss_mb() > 10
+    v = host.versions()
+    assert v["onnxruntime"] and v["omniunet_edge"] and v["python"]
+    mb, how = host.gpu_memory_mb()
+    assert (mb is None) == ("not" in how)

@@ -1,0 +1,110 @@
+"""The criteria and thresholds, the verdict and the report's JSON (pure data)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from omniunet_edge.check.compare import compare_frame
+from omniunet_edge.check.verdict import (
+    FAILED,
+    FIT,
+    MIN_AGREEMENT,
+    NOT_CHECKED,
+    NOT_FIT,
+    PASSED,
+    CheckReport,
+    effective_precision,
+    judge,
+)
+from omniunet_edge.providers import CPU, CUDA, TENSORRT
+
+
+def summary(mean=1.0, nonfinite=None, ref_nonfinite=None, faults=0):
+    return {"agreement": {"frames": 4, "mean": mean, "worst": mean}, "nonfinite": nonfinite or {},
+            "reference_nonfinite": ref_nonfinite or {}, "nonfinite_frames": 1 if nonfinite else 0,
+            "contract_fault_frames": faults}
+
+
+def crits(s=None, **kw):
+    args = dict(precision="fp32", primary=CPU, fallback=None, fallback_known=False, latency_p99_ms=10.0,
+                budget_ms=None)
+    args.update(kw)
+    return {c.name: c for c in judge(s or summary(), **args)}
+
+
+def test_thresholds_are_the_export_gates():
+    precision = pytest.importorskip("omniunet_export.precision")
+    assert {k: MIN_AGREEMENT[k] for k in precision.MIN_AGREEMENT} == precision.MIN_AGREEMENT
+    assert MIN_AGREEMENT == {"fp32": 0.999, "fp16": 0.995, "int8": 0.99}
+
+
+def test_effective_precision():
+    assert effective_precision("fp32", CPU) == "fp32"
+    assert effective_precision("fp32", CUDA) == "fp32"
+    assert effective_precision("fp32", TENSORRT) == "fp16"  # TensorRT with FP16 on runs it in FP16
+    assert effective_precision("fp32", TENSORRT, trt_fp16=False) == "fp32"
+    assert effective_precision("int8", TENSORRT) == "int8" and effective_precision("fp16", CPU) == "fp16"
+
+
+@pytest.mark.parametrize("precision,mean,status", [
+    ("fp32", 0.999, PASSED), ("fp32", 0.9989, FAILED), ("fp16", 0.995, PASSED), ("fp16", 0.9949, FAILED),
+    ("int8", 0.99, PASSED), ("int8", 0.9899, FAILED)])
+def test_agreement_threshold_per_precision(precision, mean, status):
+    c = crits(summary(mean), precision=precision)["agreement"]
+    assert c.status == status and c.threshold == MIN_AGREEMENT[precision]
+    assert f"{precision} threshold" in c.message
+
+
+def test_fp32_under_tensorrt_is_held_to_fp16():
+    c = crits(summary(0.997), precision="fp32", primary=TENSORRT)["agreement"]
+    assert c.status == PASSED and c.threshold == 0.995 and "FP32 graph under TensorRT FP16" in c.message
+
+
+def test_finite_contract_and_latency():
+    c = crits(summary(nonfinite={"confidence": 7488, "logits": 0}))
+    assert c["finite"].status == FAILED and "non-finite outputs" in c["finite"].message
+    assert "7488 in confidence" in c["finite"].message
+    assert crits(summary(ref_nonfinite={"logits": 3}))["finite"].status == FAILED
+    assert crits(summary(faults=2))["contract"].status == FAILED
+    assert crits()["latency"].status == NOT_CHECKED
+    assert crits(budget_ms=10.0)["latency"].status == PASSED
+    late = crits(budget_ms=0.001)["latency"]
+    assert late.status == FAILED and "above the budget 0.001 ms" in late.message
+    assert crits(summary(None))["agreement"].status == FAILED
+
+
+def report(criteria):
+    import numpy as np
+
+    z = np.zeros((1, 2, 2), np.uint8)
+    c = np.full((1, 2, 2), 0.5, np.float32)
+    lg = np.zeros((1, 8, 1, 1), np.float32)
+    fig = compare_frame("sample", "synthetic-100", 8, ref_labels=z, ref_conf=c, ref_logits=lg, labels=z, conf=c,
+                        logits=None)
+    model = {"path": "m.onnx", "precision": "fp32", "size": [2, 2], "untrained": False}
+    return CheckReport(model=model, reference={**model, "same_file": True}, device="cpu",
+                       providers={"session": [CPU]}, node_assignment={}, frames=[fig],
+                       summary={"agreement_by_source": {"sample": {"frames": 1, "mean": 1.0, "worst": 1.0}},
+                                "per_class": {}, "max_dlogit": None, "conf_drift_mean": 0.0, "conf_drift_max": 0.0},
+                       timing={"session_build_ms": 1.0, "first_run_ms": 1.0, "warm_p50_ms": None, "iterations": 0},
+                       memory={"peak_rss_mb": 1.0, "gpu_mb": None, "gpu_note": "n/a"}, host={}, versions={},
+                       criteria=criteria, created="2026-01-01T00:00:00+00:00")
+
+
+def test_verdict_and_round_trip():
+    fit = report(list(crits().values()))
+    assert fit.fit and fit.verdict == FIT and fit.format().splitlines()[-1] == "verdict: fit to fly"
+    bad = report(list(crits(summary(0.5, nonfinite={"confidence": 1}), budget_ms=0.001).values()))
+    assert not bad.fit and [c.name for c in bad.failed] == ["agreement", "finite", "latency"]
+    last = bad.format().splitlines()[-1]
+    assert last.startswith(f"verdict: {NOT_FIT}: agreement:") and "non-finite" in last and "budget" in last
+    for r in (fit, bad):
+        text = r.to_json()
+        d = json.loads(text)
+        assert d["verdict"] == r.verdict and d["fit"] == r.fit and len(d["failed"]) == len(r.failed)
+        back = CheckReport.from_json(text)
+        assert back == r and back.to_dict() == d
+    with pytest.raises(ValueError, match="not an omniunet-check report"):
+        CheckReport.from_dict({"tool": "other"})

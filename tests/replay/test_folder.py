@@ -1,0 +1,112 @@
+"""Replay of frame folders (raw and BASEPROD layouts) and side-by-side videos, end to end on
+generated frames."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from omniunet_edge.errors import InputError
+from omniunet_edge.registration import Registrar
+from omniunet_edge.replay.folder import replay_folder
+from omniunet_edge.replay.video import VideoSink, figure_writer
+from omniunet_edge.sample import synthetic_scene
+from omniunet_edge.segmenter import Segmenter
+
+from ..conftest import SMALL_CALIBRATION
+
+
+@pytest.fixture(scope="module")
+def seg(small_onnx):
+    return Segmenter(small_onnx, device="cpu", calibration=SMALL_CALIBRATION)
+
+
+def raw_folder(root, n=4):
+    """rgb/<id>.png, depth/<id>.png (16-bit mm), thermal/<id>.npy; frame 2 has no thermal,
+    frame 3's RGB is a corrupt PNG."""
+    for sub in ("rgb", "depth", "thermal"):
+        (root / sub).mkdir(parents=True)
+    scenes = [synthetic_scene(SMALL_CALIBRATION, seed=i) for i in range(n)]
+    for i, s in enumerate(scenes):
+        name = f"f{i:03d}"
+        cv2.imwrite(str(root / "rgb" / f"{name}.png"), s.rgb[..., ::-1])
+        cv2.imwrite(str(root / "depth" / f"{name}.png"), np.round(s.depth * 1000).astype(np.uint16))
+        if i != 2:
+            np.save(root / "thermal" / f"{name}.npy", s.thermal)
+    (root / "rgb" / "f003.png").write_bytes(b"\x89PNG not really")
+    return scenes
+
+
+def test_raw_folder(tmp_path, seg):
+    scenes = raw_folder(tmp_path / "in")
+    summary = replay_folder(seg, tmp_path / "in", tmp_path / "out", figures=True)
+    assert (summary["layout"], summary["frames"], summary["segmented"], summary["skipped"]) == ("raw", 4, 3, 1)
+    on_disk = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert on_disk == json.loads(json.dumps(summary))
+    bad = on_disk["per_frame"][3]
+    assert bad["id"] == "f003" and "cannot decode" in bad["error"]
+    assert on_disk["per_frame"][2]["flags"].get("thermal_absent") == 1
+    assert on_disk["per_frame"][2]["modalities"] == ["rgb", "depth"]
+    for i in range(3):
+        s = scenes[i]
+        ref = seg.segment(s.rgb, np.round(s.depth * 1000).astype(np.uint16), s.thermal if i != 2 else None)
+        png = cv2.imread(str(tmp_path / "out" / f"f{i:03d}.png"))[..., ::-1]
+        assert np.array_equal(png, ref.colorize())
+        assert sum(on_disk["per_frame"][i]["class_fractions"].values()) == pytest.approx(1.0, abs=1e-3)
+        fig = cv2.imread(str(tmp_path / "out" / f"f{i:03d}_figure.png"))
+        assert fig.shape[1] > 3 * ref.labels.shape[1]
+
+
+def test_baseprod_folder(tmp_path, seg):
+    reg = Registrar(SMALL_CALIBRATION)
+    root = tmp_path / "set"
+    for sub in ("imgs", "depths", "thermals"):
+        (root / sub).mkdir(parents=True)
+    s = synthetic_scene(SMALL_CALIBRATION, seed=5)
+    depth = s.depth.astype(np.float64)
+    rgb_c, depth_c, th_c = reg.crop(s.rgb), reg.crop(depth), reg.register(s.thermal, depth)
+    cv2.imwrite(str(root / "imgs" / "a.png"), np.ascontiguousarray(rgb_c)[..., ::-1])
+    np.savetxt(root / "depths" / "ad.csv", depth_c, delimiter=",", fmt="%.6f")
+    np.savetxt(root / "thermals" / "at.csv", th_c, delimiter=",", fmt="%.6f")
+    summary = replay_folder(seg, root, tmp_path / "out")
+    assert summary["layout"] == "baseprod" and summary["segmented"] == 1
+    d = np.loadtxt(root / "depths" / "ad.csv", delimiter=",")
+    t = np.loadtxt(root / "thermals" / "at.csv", delimiter=",")
+    ref = seg.segment_registered(np.ascontiguousarray(rgb_c), d, t)
+    assert np.array_equal(cv2.imread(str(tmp_path / "out" / "a.png"))[..., ::-1], ref.colorize())
+
+
+def test_video(tmp_path, seg):
+    raw_folder(tmp_path / "in")
+    with VideoSink(tmp_path / "run.mp4", fps=5) as sink:
+        replay_folder(seg, tmp_path / "in", tmp_path / "out", on_frame=figure_writer(seg, sink))
+    assert sink.frames == 3
+    cap = cv2.VideoCapture(str(tmp_path / "run.mp4"))
+    n = 0
+    while cap.read()[0]:
+        n += 1
+    cap.release()
+    assert n == 3
+
+
+def test_refusals(tmp_path, seg):
+    with pytest.raises(InputError, match="does not exist"):
+        replay_folder(seg, tmp_path / "nope", tmp_path / "out")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(InputError, match="neither the BASEPROD layout"):
+        replay_folder(seg, tmp_path / "empty", tmp_path / "out")
+    raw_folder(tmp_path / "in", n=1)
+    with pytest.raises(InputError, match="parent"):
+        replay_folder(seg, tmp_path / "in", tmp_path / "missing" / "out")
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(InputError, match="not a folder"):
+        replay_folder(seg, tmp_path / "in", tmp_path / "file")
+    with pytest.raises(InputError, match="unsupported extension"):
+        VideoSink(tmp_path / "v.gif", fps=5)
+    with pytest.raises(InputError, match="does not exist"):
+        VideoSink(tmp_path / "missing" / "v.mp4", fps=5)
+    with pytest.raises(InputError, match="frame rate"):
+        VideoSink(tmp_path / "v.mp4", fps=float("nan"))
