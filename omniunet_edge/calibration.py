@@ -29,14 +29,12 @@ from __future__ import annotations
 import json
 import math
 import numbers
-import os
-import stat
-import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from .errors import CalibrationError, one_line
+from .files import FileRefused, read_regular, write_atomic
 
 #: Focal lengths, in pixels: a 1 px focal length is already a > 170 degree lens on any sensor.
 FOCAL_PX = (1.0, 1e5)
@@ -205,17 +203,15 @@ class Calibration:
             raise CalibrationError(f"malformed calibration: {exc}") from None
 
     def save(self, path: str | Path) -> None:
-        """Write the calibration as JSON (atomically: a temporary file renamed over ``path``)."""
-        path = Path(path)
-        text = json.dumps(self.to_dict(), indent=2) + "\n"
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        """Write the calibration as JSON (atomically: a temporary file renamed over ``path``).
+
+        Raises:
+            CalibrationError: the file cannot be written there.
+        """
         try:
-            with os.fdopen(fd, "w") as f:
-                f.write(text)
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+            write_atomic(path, json.dumps(self.to_dict(), indent=2) + "\n")
+        except FileRefused as exc:
+            raise CalibrationError(one_line(f"calibration {path} {exc.reason}")) from None
 
     @classmethod
     def load(cls, path: str | Path) -> Calibration:
@@ -257,37 +253,12 @@ def _unique_keys(pairs: list[tuple[str, object]]) -> dict:
 
 def _read_text(path: Path) -> str:
     """The text of a regular file of at most MAX_FILE_BYTES, without blocking on a FIFO or
-    reading a device."""
+    reading a device (:func:`omniunet_edge.files.read_regular`)."""
     try:
-        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
-    except OSError as exc:
-        raise CalibrationError(one_line(f"cannot read calibration {path}: {exc.strerror or exc}")) from None
-    try:
-        st = os.fstat(fd)
-        if not stat.S_ISREG(st.st_mode):
-            kind = ("a directory" if stat.S_ISDIR(st.st_mode) else "a FIFO" if stat.S_ISFIFO(st.st_mode)
-                    else "a device" if stat.S_ISCHR(st.st_mode) or stat.S_ISBLK(st.st_mode)
-                    else "a socket" if stat.S_ISSOCK(st.st_mode) else "not a plain file")
-            raise CalibrationError(f"cannot read calibration {path}: not a regular file ({kind})")
-        if st.st_size > MAX_FILE_BYTES:
-            raise CalibrationError(f"cannot read calibration {path}: {st.st_size} bytes; a rig file is at most"
-                                   f" {MAX_FILE_BYTES} bytes")
-        chunks, size = [], 0
-        while size <= MAX_FILE_BYTES:
-            chunk = os.read(fd, MAX_FILE_BYTES + 1 - size)
-            if not chunk:
-                break
-            chunks.append(chunk)
-            size += len(chunk)
-        if size > MAX_FILE_BYTES:
-            raise CalibrationError(f"cannot read calibration {path}: more than {MAX_FILE_BYTES} bytes")
-        data = b"".join(chunks)
-    except OSError as exc:
-        raise CalibrationError(one_line(f"cannot read calibration {path}: {exc.strerror or exc}")) from None
-    finally:
-        os.close(fd)
-    try:
+        data = read_regular(path, MAX_FILE_BYTES, allow_empty=True)
         return data.decode("utf-8")
+    except FileRefused as exc:
+        raise CalibrationError(one_line(f"cannot read calibration {path}: it {exc.reason}")) from None
     except UnicodeDecodeError as exc:
         raise CalibrationError(one_line(f"cannot read calibration {path}: {exc}")) from None
 

@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .errors import ModelError
+from .onnxfile import metadata
 
 log = logging.getLogger(__name__)
 
@@ -169,76 +170,15 @@ def build_watch(what: str, last_s: float | None, heartbeat_s: float = BUILD_HEAR
         log.warning("built %s in %.0f s", what, out["seconds"])
 
 
-# -- contract metadata without loading the model ---------------------------------------
-
-#: ModelProto's field numbers (onnx/onnx.proto3): metadata_props, and StringStringEntryProto's.
-_METADATA_PROPS, _KEY, _VALUE = 14, 1, 2
-_MAX_ENTRY = 1 << 20
-
-
 def read_metadata(path: Path) -> dict[str, str]:
-    """The ``metadata_props`` of an ONNX file, read from its top-level protobuf fields
-    without loading the graph (the weights are skipped over, not read): the TensorRT
-    options depend on the model's precision, and must be set before a session exists.
+    """The ``metadata_props`` of an ONNX file, read without loading the graph
+    (:func:`omniunet_edge.onnxfile.metadata`): the TensorRT options depend on the model's
+    precision, and must be set before a session exists.
 
     Raises:
         ModelError: not a protobuf this can walk (a corrupt or foreign file).
     """
-    meta: dict[str, str] = {}
     try:
-        with Path(path).open("rb") as f:
-            size = os.fstat(f.fileno()).st_size
-            while f.tell() < size:
-                field_no, wire = divmod(_varint(f), 8)
-                if wire == 0:
-                    _varint(f)
-                elif wire == 1:
-                    f.seek(8, os.SEEK_CUR)
-                elif wire == 5:
-                    f.seek(4, os.SEEK_CUR)
-                elif wire == 2:
-                    n = _varint(f)
-                    if field_no == _METADATA_PROPS and n <= _MAX_ENTRY:
-                        k, v = _entry(f.read(n))
-                        meta[k] = v
-                    else:
-                        f.seek(n, os.SEEK_CUR)
-                else:
-                    raise ValueError(f"unexpected wire type {wire}")
-                if f.tell() > size:
-                    raise ValueError("truncated")
-    except (OSError, ValueError, UnicodeDecodeError) as exc:
+        return metadata(path)
+    except (OSError, ValueError) as exc:
         raise ModelError(f"cannot read the metadata of {path}: {exc}") from None
-    return meta
-
-
-def _varint(f) -> int:
-    out, shift = 0, 0
-    while True:
-        b = f.read(1)
-        if not b:
-            raise ValueError("truncated varint")
-        out |= (b[0] & 0x7F) << shift
-        if not b[0] & 0x80:
-            return out
-        shift += 7
-        if shift > 63:
-            raise ValueError("varint too long")
-
-
-def _entry(data: bytes) -> tuple[str, str]:
-    import io
-
-    f = io.BytesIO(data)
-    key = value = ""
-    while f.tell() < len(data):
-        field_no, wire = divmod(_varint(f), 8)
-        if wire != 2:
-            raise ValueError("metadata entry is not two strings")
-        n = _varint(f)
-        text = f.read(n).decode("utf-8")
-        if field_no == _KEY:
-            key = text
-        elif field_no == _VALUE:
-            value = text
-    return key, value

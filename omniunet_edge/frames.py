@@ -8,8 +8,6 @@ scores one, and the CLIs read single frames; all of them read files the same way
 from __future__ import annotations
 
 import io
-import os
-import stat
 import warnings
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -21,6 +19,7 @@ from numpy.typing import NDArray
 
 from .contract import TerrainClass
 from .errors import InputError, one_line
+from .files import FileRefused, read_regular
 
 #: No frame file (PNG/JPG/TIFF, CSV or NPY) is larger than this: a 1280x720 float64 CSV is
 #: about 10 MB, the same frame as NPY 7.4 MB.
@@ -36,56 +35,18 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff")
 NPY_KINDS = "buifc"
 
 
-def _kind_of(mode: int) -> str:
-    if stat.S_ISDIR(mode):
-        return "a directory"
-    if stat.S_ISFIFO(mode):
-        return "a FIFO"
-    if stat.S_ISCHR(mode) or stat.S_ISBLK(mode):
-        return "a device"
-    if stat.S_ISSOCK(mode):
-        return "a socket"
-    return "not a plain file"
-
-
 def read_bytes(path: Path, what: str, cap: int = MAX_FRAME_BYTES) -> bytes:
-    """The contents of the regular file ``path``, at most ``cap`` bytes. Opened without
-    blocking and checked with ``fstat`` before anything is read, so a FIFO, a device (a link
-    to ``/dev/zero``) or a directory is refused at once; never more than ``cap + 1`` bytes
-    are read.
+    """The contents of the regular file ``path``, at most ``cap`` bytes, without blocking on
+    a FIFO or reading a device (:func:`omniunet_edge.files.read_regular`).
 
     Raises:
         InputError: missing, not a regular file, empty, larger than ``cap`` or unreadable;
             ``what`` ("depth file", "mask") names it in the message.
     """
     try:
-        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
-    except FileNotFoundError:
-        raise InputError(f"{what} {path} does not exist") from None
-    except OSError as exc:
-        raise InputError(one_line(f"cannot read {what} {path}: {exc.strerror or exc}")) from None
-    try:
-        st = os.fstat(fd)
-        if not stat.S_ISREG(st.st_mode):
-            raise InputError(f"{what} {path} is not a regular file ({_kind_of(st.st_mode)})")
-        if st.st_size > cap:
-            raise InputError(f"{what} {path} is {st.st_size} bytes; at most {cap} are read")
-        chunks, size = [], 0
-        while size <= cap:
-            chunk = os.read(fd, cap + 1 - size)
-            if not chunk:
-                break
-            chunks.append(chunk)
-            size += len(chunk)
-    except OSError as exc:
-        raise InputError(one_line(f"cannot read {what} {path}: {exc.strerror or exc}")) from None
-    finally:
-        os.close(fd)
-    if size > cap:
-        raise InputError(f"{what} {path} is more than {cap} bytes; at most {cap} are read")
-    if size == 0:
-        raise InputError(f"{what} {path} is empty")
-    return b"".join(chunks)
+        return read_regular(path, cap)
+    except FileRefused as exc:
+        raise InputError(one_line(f"{what} {path} {exc.reason}")) from None
 
 
 def _check_size(path: Path, kind: str, shape: tuple[int, ...], what: str) -> None:

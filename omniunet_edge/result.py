@@ -15,7 +15,6 @@ from __future__ import annotations
 import math
 import numbers
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -26,6 +25,7 @@ from numpy.typing import NDArray
 from .checks import describe
 from .contract import TerrainClass
 from .errors import InputError, ModelError, one_line
+from .files import FileRefused, write_atomic
 from .flags import MODEL_OUTPUT_INVALID
 
 #: Traversal cost of every pixel of an unusable map: ROS costmaps' NO_INFORMATION (255),
@@ -35,8 +35,6 @@ UNKNOWN_COST = 255.0
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp")
 ARRAY_EXTENSIONS = (".npz",)
 #: The process umask (read once, at import), for the mode of saved files.
-_UMASK = os.umask(0o022)
-os.umask(_UMASK)
 
 
 def _number(x: object) -> bool:
@@ -156,20 +154,8 @@ class Segmentation:
 
             def write(f) -> None:
                 f.write(data.tobytes())
-        tmp = None
         try:
-            fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=folder)
-            with os.fdopen(fd, "wb") as f:
-                write(f)
-            os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600; a saved map is an ordinary file
-            os.replace(tmp, p)
-            tmp = None
-        except OSError as exc:
-            raise InputError(one_line(f"cannot save {p}: {exc.strerror or exc}")) from None
-        finally:
-            if tmp is not None:
-                try:
-                    os.unlink(tmp)
-                except OSError:
-                    pass
+            write_atomic(p, write)
+        except FileRefused as exc:
+            raise InputError(one_line(f"cannot save {p}: it {exc.reason}")) from None
         return p

@@ -6,7 +6,8 @@ model under test on the chosen provider against a CPU FP32 reference on the same
 inputs (the built-in sample and the user's frames), the node assignment per provider (which
 op types fell back from TensorRT), warm latency against a budget and the paper's figures,
 memory, and one verdict, ``fit to fly`` or ``not fit`` with every failed criterion, with a
-JSON report for bug reports.
+JSON report for bug reports. Node op types and metadata come straight from the ONNX file
+through the core's :mod:`omniunet_edge.onnxfile` (no ``onnx`` package).
 
 =============== =====================================================================
 module          what
@@ -15,7 +16,6 @@ module          what
 ``compare``     per-frame figures (agreement, per class, max |dlogit|, drift, non-finite)
 ``assignment``  provider per node from ONNX Runtime's assignment API or profiling trace;
                 the TensorRT fallback
-``onnxfile``    node op types and metadata straight from the ONNX file (no ``onnx`` package)
 ``host``        host, versions, the paper's 673 ms (Orin) / 137.5 ms (RTX 2070), memory
 ``verdict``     the criteria and thresholds, the verdict, the JSON report
 =============== =====================================================================

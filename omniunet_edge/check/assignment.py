@@ -14,7 +14,7 @@ Two sources, both read as plain data so that the fallback logic is tested withou
 
 Both name the nodes of ONNX Runtime's optimised graph (fused nodes such as a Gemm get new
 names) and give each node's op type themselves. Where an op type is missing, it is looked up
-by node name in the ONNX file, read with the small protobuf reader of :mod:`.onnxfile` (the
+by node name in the ONNX file, read with the small protobuf reader of :mod:`omniunet_edge.onnxfile` (the
 runtime does not depend on the ``onnx`` package); the file's node count goes in the report.
 
 What ran here: both readers on CPU-only sessions and on fake TensorRT/CUDA/CPU data
@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..providers import CPU, TENSORRT
-from .onnxfile import graph_op_types
+from ..onnxfile import graph_op_types
 
 #: Node names of a fallback listed in the report, at most.
 MAX_LISTED = 50

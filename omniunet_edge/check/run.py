@@ -49,7 +49,7 @@ from ..providers import CPU, CUDA, TENSORRT, CUDAConfig, TensorRTConfig, cuda_op
 from . import assignment as assign
 from .compare import FrameFigures, compare_frame, percentile, summarise
 from .host import detect_host, gpu_memory_mb, paper_figure, peak_rss_mb, versions
-from .onnxfile import graph_op_types, metadata
+from ..onnxfile import graph_op_types, metadata
 from .verdict import MIN_AGREEMENT, CheckReport, judge
 
 log = logging.getLogger(__name__)

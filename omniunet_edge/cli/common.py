@@ -12,11 +12,11 @@ import math
 import os
 import stat
 import sys
-import tempfile
 from collections.abc import Iterable
 from pathlib import Path
 
-from ..errors import InputError
+from .. import files
+from ..errors import InputError, one_line
 from ..providers import DEVICE_CHOICES
 
 #: Image files the CLIs write (OpenCV encoders that are always present).
@@ -89,30 +89,16 @@ def check_distinct(outputs: dict[str, Path | None]) -> None:
 
 
 def write_atomic(path: Path, data: bytes | str) -> Path:
-    """Write ``data`` to a temporary file beside ``path``, then rename it into place: a
-    failure leaves no partial file and an older file of that name untouched.
+    """Write ``data`` atomically (:func:`omniunet_edge.files.write_atomic`).
 
     Raises:
         InputError: the write failed (one line).
     """
-    path = Path(path)
-    raw = data.encode() if isinstance(data, str) else data
-    tmp = None
     try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.fchmod(fd, 0o666 & ~umask)  # the mode a plain open() would give, not mkstemp's 0600
-        with os.fdopen(fd, "wb") as f:
-            f.write(raw)
-        os.replace(tmp, path)
-        tmp = None
-    except OSError as exc:
-        raise InputError(f"cannot write {path}: {exc.strerror or exc}") from None
-    finally:
-        if tmp is not None:
-            Path(tmp).unlink(missing_ok=True)
-    return path
+        return files.write_atomic(path, data)
+    except files.FileRefused as exc:
+        raise InputError(one_line(f"{path} {exc.reason}")) from None
+
 
 #: The loggers of the three packages.
 LOGGERS = ("omniunet_edge", "omniunet_export", "omniunet_bench")

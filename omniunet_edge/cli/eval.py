@@ -59,12 +59,7 @@ def main(argv: list[str] | None = None) -> int:
     from ..frames import LabelledSet
     from ..segmenter import Segmenter
 
-    progress = None
-    if not args.no_progress:
-        from tqdm import tqdm
-
-        def progress(ids):
-            return tqdm(ids, desc="omniunet-eval", unit="img", file=sys.stderr)
+    progress = None if args.no_progress else _progress
 
     try:
         # Everything that can be refused without the model, before it is loaded.
@@ -93,6 +88,12 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\nconfusion matrix: {args.confusion}" + (f"; JSON: {args.json}" if args.json else "")
           + (f"; CSV: {args.csv}" if args.csv else ""))
     return 0
+
+
+def _progress(ids):
+    from tqdm import tqdm
+
+    return tqdm(ids, desc="omniunet-eval", unit="img", file=sys.stderr)
 
 
 if __name__ == "__main__":

@@ -11,8 +11,6 @@ from __future__ import annotations
 import csv
 import io
 import json
-import os
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -20,7 +18,8 @@ import cv2
 import numpy as np
 
 from ..contract import TerrainClass
-from ..errors import InputError
+from ..errors import InputError, one_line
+from ..files import FileRefused, write_atomic
 from .metrics import METRICS, READINGS, Evaluation
 
 #: The paper's reported figures (OmniUnet paper, table II and text; pipeline.md), in percent.
@@ -132,31 +131,15 @@ def write_csv(ev: Evaluation, path: Path) -> None:
 
 
 def _write_atomic(path: Path, data: bytes) -> Path:
-    """Write to a temporary file in ``path``'s folder, then rename it into place.
+    """Write atomically (:func:`omniunet_edge.files.write_atomic`).
 
     Raises:
         InputError: the folder does not exist, or the write failed.
     """
-    if not path.parent.is_dir():
-        raise InputError(f"cannot write {path}: folder {path.parent} does not exist")
-    if path.is_dir():
-        raise InputError(f"cannot write {path}: it is a folder")
-    tmp = None
     try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.fchmod(fd, 0o666 & ~umask)
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-        tmp = None
-    except OSError as exc:
-        raise InputError(f"cannot write {path}: {exc.strerror or exc}") from None
-    finally:
-        if tmp is not None:
-            Path(tmp).unlink(missing_ok=True)
-    return path
+        return write_atomic(path, data)
+    except FileRefused as exc:
+        raise InputError(one_line(f"{path} {exc.reason}")) from None
 
 
 def confusion_png(ev: Evaluation, path: Path, cell: int = 44) -> Path:

@@ -12,7 +12,7 @@ import pytest
 
 from omniunet_edge import contract
 from omniunet_edge.check import assignment as assign
-from omniunet_edge.check.onnxfile import graph_op_types, metadata
+from omniunet_edge.onnxfile import graph_op_types, metadata
 from omniunet_edge.check.run import open_session
 from omniunet_edge.check.verdict import FAILED, NOT_CHECKED, PASSED, judge
 from omniunet_edge.providers import CPU, CUDA, TENSORRT

@@ -186,11 +186,11 @@ def test_legacy_pickle_and_numpy_file(tmp_path):
 
 def test_directory_fifo_and_device(tmp_path):
     (tmp_path / "d.pt").mkdir()
-    _refused(tmp_path / "d.pt", r"not a file \(a directory\)")
+    _refused(tmp_path / "d.pt", r"not a regular file \(a directory\)")
     os.mkfifo(tmp_path / "f.pt")
-    _refused(tmp_path / "f.pt", r"not a file \(a FIFO\)")  # without blocking on the FIFO
+    _refused(tmp_path / "f.pt", r"not a regular file \(a FIFO\)")  # without blocking on the FIFO
     (tmp_path / "z.pt").symlink_to("/dev/zero")
-    _refused(tmp_path / "z.pt", r"not a file \(a device\)")
+    _refused(tmp_path / "z.pt", r"not a regular file \(a device\)")
 
 
 def test_zero_d_tensor_where_a_weight_belongs(small_state_dict):

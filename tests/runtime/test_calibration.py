@@ -182,7 +182,7 @@ def test_directory_and_oversized_file(tmp_path):
     big = tmp_path / "big.json"
     d = SMALL_RIG.to_dict()
     big.write_text(json.dumps(d) + " " * calmod.MAX_FILE_BYTES)
-    refused(Calibration.load, big, match=f"at most {calmod.MAX_FILE_BYTES} bytes")
+    refused(Calibration.load, big, match=f"at most {calmod.MAX_FILE_BYTES} are read")
     # Exactly at the cap still loads (whitespace is valid JSON).
     exact = tmp_path / "exact.json"
     text = json.dumps(d)

@@ -84,7 +84,9 @@ def test_save_images(seg_result, tmp_path, ext):
     assert img.shape == (12, 16, 3)
     assert [x.name for x in tmp_path.iterdir()] == [p.name]  # no temporary left
     mode = stat.S_IMODE(os.stat(p).st_mode)
-    assert mode == 0o666 & ~result_module._UMASK
+    umask = os.umask(0)
+    os.umask(umask)
+    assert mode == 0o666 & ~umask  # a plain open()'s mode, not mkstemp's 0600
 
 
 def test_save_npz(seg_result, tmp_path):

@@ -1,17 +1,22 @@
-"""What the check reads from an ONNX file without a session and without the ``onnx``
-package (the runtime install on a Jetson has neither torch nor onnx): the main graph's node
-names and op types, and the metadata (``metadata_props``). A minimal protobuf wire-format
-reader: initializers and other fields are skipped by length, not decoded.
+"""What the runtime reads from an ONNX file without a session and without the ``onnx``
+package (the runtime install on a Jetson has neither torch nor onnx): the metadata
+(``metadata_props``: before a TensorRT session exists, and in ``omniunet-check``) and the
+main graph's node names and op types (``omniunet-check``). A minimal protobuf wire-format
+reader: the top-level fields are walked in the file by their lengths, so reading the
+metadata skips over the weights without reading them.
 
 Field numbers from onnx.proto3: ModelProto.graph = 7, ModelProto.metadata_props = 14;
 GraphProto.node = 1; NodeProto.name = 3, NodeProto.op_type = 4; StringStringEntryProto
 key = 1, value = 2. What ran here: both readers on real exports, checked against the onnx
-package's own parse (tests/check/test_assignment.py).
+package's own parse (tests/check/test_assignment.py, tests/runtime/test_engines.py).
 """
 
 from __future__ import annotations
 
+import os
+from collections.abc import Iterator
 from pathlib import Path
+from typing import BinaryIO
 
 _MODEL_GRAPH, _MODEL_METADATA = 7, 14
 _GRAPH_NODE = 1
@@ -32,6 +37,42 @@ def _varint(buf: memoryview, pos: int) -> tuple[int, int]:
         shift += 7
         if shift > 63:
             raise ValueError("varint too long")
+
+
+def _file_varint(f: BinaryIO) -> int:
+    data = b""
+    while True:
+        b = f.read(1)
+        if not b:
+            raise ValueError("truncated varint")
+        data += b
+        if not b[0] & 0x80 or len(data) > 10:
+            return _varint(memoryview(data), 0)[0]
+
+
+def _top_level(f: BinaryIO, wanted: int) -> Iterator[bytes]:
+    """The length-delimited top-level fields numbered ``wanted`` of the message in ``f``,
+    each read whole; every other field is skipped by seeking past it."""
+    size = os.fstat(f.fileno()).st_size
+    while f.tell() < size:
+        key = _file_varint(f)
+        number, wire = key >> 3, key & 7
+        if wire == 0:
+            _file_varint(f)
+        elif wire in (1, 5):
+            f.seek(8 if wire == 1 else 4, os.SEEK_CUR)
+        elif wire == 2:
+            n = _file_varint(f)
+            if f.tell() + n > size:
+                raise ValueError("truncated field")
+            if number == wanted:
+                yield f.read(n)
+            else:
+                f.seek(n, os.SEEK_CUR)
+        else:
+            raise ValueError(f"wire type {wire} is not in protobuf 3")
+        if f.tell() > size:
+            raise ValueError("truncated field")
 
 
 def _fields(buf: memoryview):
@@ -63,10 +104,6 @@ def _text(value: memoryview) -> str:
     return bytes(value).decode("utf-8", "replace")
 
 
-def _read(path: str | Path) -> memoryview:
-    return memoryview(Path(path).read_bytes())
-
-
 def graph_op_types(path: str | Path) -> dict[str, str]:
     """Node name -> op type of the main graph (nodes without a name are left out).
 
@@ -75,9 +112,9 @@ def graph_op_types(path: str | Path) -> dict[str, str]:
         ValueError: it is not a protobuf message.
     """
     out: dict[str, str] = {}
-    for number, wire, graph in _fields(_read(path)):
-        if number != _MODEL_GRAPH or wire != 2:
-            continue
+    with Path(path).open("rb") as f:
+        graphs = [memoryview(g) for g in _top_level(f, _MODEL_GRAPH)]
+    for graph in graphs:
         for gnum, gwire, node in _fields(graph):
             if gnum != _GRAPH_NODE or gwire != 2:
                 continue
@@ -100,11 +137,11 @@ def metadata(path: str | Path) -> dict[str, str]:
         ValueError: it is not a protobuf message.
     """
     out: dict[str, str] = {}
-    for number, wire, entry in _fields(_read(path)):
-        if number != _MODEL_METADATA or wire != 2:
-            continue
+    with Path(path).open("rb") as f:
+        entries = list(_top_level(f, _MODEL_METADATA))
+    for entry in entries:
         key = value = ""
-        for enum, ewire, v in _fields(entry):
+        for enum, ewire, v in _fields(memoryview(entry)):
             if ewire == 2 and enum == _ENTRY_KEY:
                 key = _text(v)
             elif ewire == 2 and enum == _ENTRY_VALUE:

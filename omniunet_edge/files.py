@@ -1,0 +1,130 @@
+"""Reading and writing files without trusting them: the one place that does either.
+
+* :func:`read_regular` reads a regular file of at most ``cap`` bytes. The file is opened
+  with ``O_NONBLOCK`` and checked with ``fstat`` before anything is read, so a FIFO, a
+  device (a symlink to ``/dev/zero``) or a directory is refused at once and never blocks;
+  never more than ``cap + 1`` bytes are read.
+* :func:`open_regular` is its first half, for a reader that streams (a checkpoint).
+* :func:`write_atomic` writes to a temporary file beside the target and renames it into
+  place: a failure leaves no partial file and an older file of that name untouched.
+
+Failures are :class:`FileRefused`, whose ``reason`` completes a sentence about the file
+("does not exist", "is not a regular file (a FIFO)", ...); each caller turns it into its
+own error type with its own subject ("rgb file x.png", "calibration rig.json").
+"""
+
+from __future__ import annotations
+
+import os
+import stat
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+from typing import BinaryIO
+
+
+class FileRefused(Exception):
+    """A file that cannot be used, and why (``reason``: a phrase after the file's name)."""
+
+    def __init__(self, reason: str) -> None:
+        super().__init__(reason)
+        self.reason = reason
+
+
+def file_kind(mode: int) -> str:
+    """What a non-regular file is, for a message."""
+    if stat.S_ISDIR(mode):
+        return "a directory"
+    if stat.S_ISFIFO(mode):
+        return "a FIFO"
+    if stat.S_ISCHR(mode) or stat.S_ISBLK(mode):
+        return "a device"
+    if stat.S_ISSOCK(mode):
+        return "a socket"
+    return "not a plain file"
+
+
+def open_regular(path: str | Path) -> tuple[int, os.stat_result]:
+    """A non-blocking read descriptor of the regular file ``path`` and its ``fstat``; the
+    caller closes it.
+
+    Raises:
+        FileRefused: missing, unreadable, or not a regular file.
+    """
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+    except FileNotFoundError:
+        raise FileRefused("does not exist") from None
+    except (OSError, ValueError) as exc:  # ValueError: a NUL byte in the name
+        raise FileRefused(f"cannot be opened: {getattr(exc, 'strerror', None) or exc}") from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise FileRefused(f"is not a regular file ({file_kind(st.st_mode)})")
+    except BaseException:
+        os.close(fd)
+        raise
+    return fd, st
+
+
+def read_regular(path: str | Path, cap: int, *, allow_empty: bool = False) -> bytes:
+    """The contents of the regular file ``path``, at most ``cap`` bytes.
+
+    Raises:
+        FileRefused: missing, not a regular file, larger than ``cap``, empty (unless
+            ``allow_empty``) or unreadable.
+    """
+    fd, st = open_regular(path)
+    try:
+        if st.st_size > cap:
+            raise FileRefused(f"is {st.st_size} bytes; at most {cap} are read")
+        chunks, size = [], 0
+        while size <= cap:
+            chunk = os.read(fd, cap + 1 - size)
+            if not chunk:
+                break
+            chunks.append(chunk)
+            size += len(chunk)
+    except OSError as exc:
+        raise FileRefused(f"cannot be read: {exc.strerror or exc}") from None
+    finally:
+        os.close(fd)
+    if size > cap:
+        raise FileRefused(f"is more than {cap} bytes; at most {cap} are read")
+    if size == 0 and not allow_empty:
+        raise FileRefused("is empty")
+    return b"".join(chunks)
+
+
+def write_atomic(path: str | Path, data: bytes | str | Callable[[BinaryIO], None]) -> Path:
+    """Write ``data`` (bytes, text, or a function that writes into the open file) to a
+    temporary file beside ``path`` with the mode a plain ``open()`` would give, then rename
+    it over ``path``.
+
+    Raises:
+        FileRefused: the folder does not exist, ``path`` is a folder, or the write failed.
+    """
+    path = Path(path)
+    if not path.parent.is_dir():
+        raise FileRefused(f"cannot be written: folder {path.parent} does not exist")
+    if path.is_dir():
+        raise FileRefused("cannot be written: it is a folder")
+    tmp = None
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.fchmod(fd, 0o666 & ~umask)  # mkstemp makes 0600
+        with os.fdopen(fd, "wb") as f:
+            if callable(data):
+                data(f)
+            else:
+                f.write(data.encode() if isinstance(data, str) else data)
+        os.replace(tmp, path)
+        tmp = None
+    except OSError as exc:
+        raise FileRefused(f"cannot be written: {exc.strerror or exc}") from None
+    finally:
+        if tmp is not None:
+            Path(tmp).unlink(missing_ok=True)
+    return path
