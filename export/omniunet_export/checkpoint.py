@@ -24,7 +24,6 @@ import itertools
 import os
 import pickle
 import re
-import stat
 import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -34,6 +33,7 @@ import torch
 
 from omniunet_edge.contract import MODALITIES, sha256_file
 from omniunet_edge.errors import CheckpointError, one_line
+from omniunet_edge.files import FileRefused, open_regular
 
 from .model import OmniUnet, OmniUnetConfig
 
@@ -52,17 +52,10 @@ class LoadedCheckpoint:
 
 def _read(path: Path) -> object:
     try:
-        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
-    except FileNotFoundError:
-        raise CheckpointError(f"checkpoint {path} does not exist or is not a file") from None
-    except OSError as exc:
-        raise CheckpointError(one_line(f"checkpoint {path} cannot be opened: {exc.strerror or exc}")) from None
+        fd, st = open_regular(path)
+    except FileRefused as exc:
+        raise CheckpointError(one_line(f"checkpoint {path} {exc.reason}")) from None
     try:
-        st = os.fstat(fd)
-        if not stat.S_ISREG(st.st_mode):
-            kind = ("a directory" if stat.S_ISDIR(st.st_mode) else "a FIFO" if stat.S_ISFIFO(st.st_mode)
-                    else "a device" if stat.S_ISCHR(st.st_mode) or stat.S_ISBLK(st.st_mode) else "not a plain file")
-            raise CheckpointError(f"checkpoint {path} does not exist or is not a file ({kind})")
         if st.st_size == 0:
             raise CheckpointError(f"checkpoint {path} is empty (0 bytes)")
         os.set_blocking(fd, True)
