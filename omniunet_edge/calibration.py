@@ -22,6 +22,9 @@ field. The rules:
   (``rotation`` may be left out: identity); an unknown or repeated field is refused, as is
   an unknown field of ``depth``/``thermal``. The path must name a regular file (a FIFO,
   device or directory is refused before anything is read) of at most ``MAX_FILE_BYTES``.
+
+Over 300 lines because the rig's file format, its physical bounds and their validation
+belong together: one owner for what a valid rig is.
 """
 
 from __future__ import annotations

@@ -35,6 +35,9 @@ statistics can say it came in another unit than the API's (Celsius, metres):
 
 Both only run when the frame's maximum could satisfy them (>= 200 for thermal, > 100 m for
 depth), so a normal frame pays nothing for them.
+
+Over 300 lines because it is every check of every input in one place (forms, settings,
+whole-frame faults, unit heuristics, the output contract), so no stage trusts what it gets.
 """
 
 from __future__ import annotations

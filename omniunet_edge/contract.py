@@ -16,6 +16,9 @@ name           dtype   shape                  meaning
 ``labels``     uint8   ``(1, H, W)``          argmax after bicubic resize to (H, W)
 ``confidence`` float32 ``(1, H, W)``          max softmax probability after the resize
 ============== ======= ====================== =============================================
+
+Over 300 lines because it is the whole contract (names, shapes, metadata, class table,
+their parsing and validation): splitting it would give the contract two owners.
 """
 
 from __future__ import annotations

@@ -26,6 +26,9 @@ What ran here (tests/check/): all of it on the CPU provider, on real FP32, FP16 
 exports of the reduced architecture and on a graph that outputs NaN. NOT RUN HERE (no GPU):
 the TensorRT and CUDA sessions; :func:`provider_args` for them is tested as data, and the
 TensorRT fallback logic on fake assignment data.
+
+Over 300 lines because the check's one loop (sessions, the same inputs to both, timing)
+is read best in one place; figures, verdicts and host detection are modules beside it.
 """
 
 from __future__ import annotations

@@ -17,6 +17,9 @@ members; the inflated size of all members; then each ``.npy`` header (read with
 :func:`numpy.lib.format.read_magic` / ``read_array_header_*``) for its dtype (plain bool,
 integer or float only: no objects, no structured or string dtypes) and its declared size.
 Arrays are never unpickled.
+
+Over 300 lines because decoding a hostile ``.npz`` safely (zip records and ``.npy``
+headers checked before any allocation) is one job and is kept in one place.
 """
 
 from __future__ import annotations

@@ -48,25 +48,27 @@ of loading the model (and on a Jetson, the TensorRT engine) itself; the wire for
   turning: a frame counts, and after ``WatchdogSec / 4`` without one the service runs a
   heartbeat inference (a blank input through ``seg.session.run``) on its worker pool. A
   hung TensorRT or CUDA call stops the pings, so systemd restarts the service.
+
+This module is long on purpose: the selector thread and the worker pool are one state
+machine over the connections, kept in one place so that its invariants (every byte held is
+in the budget, every connection is answered or closed, nothing outlives a stop) are read
+together. What has no connection state lives beside it: :mod:`.claim` (one owner per
+socket), :mod:`.limits` (the limits and the byte budget), :mod:`.systemd` (sd_notify and the
+watchdog interval), :mod:`.protocol` (the wire format) and :mod:`.client`.
 """
 
 from __future__ import annotations
 
 import collections
-import errno
-import fcntl
 import io
 import logging
 import math
 import mmap
-import os
 import queue
 import selectors
 import socket
-import stat
 import threading
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -74,10 +76,9 @@ import numpy as np
 from .. import contract
 from ..errors import InputError, OmniUnetError, ServiceError, one_line
 from ..segmenter import Segmenter
+from .claim import SocketClaim
+from .limits import Budget, Limits
 from .protocol import (
-    MAX_DECODED,
-    MAX_MEMBERS,
-    MAX_REQUEST,
     REQUEST_FIELDS,
     decode_npz,
     encode_meta,
@@ -86,6 +87,8 @@ from .protocol import (
     read_length,
 )
 
+from .systemd import sd_notify, watchdog_seconds
+
 log = logging.getLogger(__name__)
 
 _MiB = 2**20
@@ -93,253 +96,10 @@ _MiB = 2**20
 _EVICT_AFTER = 0.5
 #: Seconds without a byte after which a request still arriving does not hold up a stop.
 _DRAIN_STALL = 1.0
-#: Longest path a Unix socket address takes (sun_path is 108 bytes with its NUL).
-_SUN_PATH_MAX = 107
 
 
 class DrainTimeout(ServiceError):
     """Requests were still running inside the Segmenter when the drain timeout ran out."""
-
-
-@dataclass(frozen=True)
-class Limits:
-    """What one ``omniunet-serve`` may hold. Every field is a constructor and CLI option.
-
-    Attributes:
-        workers: worker threads (decode, segment, encode); the only threads besides the
-            caller's and the one I/O thread.
-        max_connections: open connections at most.
-        backlog: the socket's listen backlog.
-        max_request: bytes a request may have on the wire.
-        max_decoded: array bytes a request's members may declare together.
-        max_members: members a request's ``.npz`` may hold.
-        budget: bytes held for requests in flight, across all connections.
-        read_timeout: seconds a request may take to arrive once its first byte has (and a
-            reply to be taken).
-        idle_timeout: seconds a connection may stay open between requests.
-        busy_wait: seconds a request waits for budget before a ``busy`` reply.
-    """
-
-    workers: int = 2
-    max_connections: int = 64
-    backlog: int = 128
-    max_request: int = MAX_REQUEST
-    max_decoded: int = MAX_DECODED
-    max_members: int = MAX_MEMBERS
-    budget: int = 256 * _MiB
-    read_timeout: float = 10.0
-    idle_timeout: float = 30.0
-    busy_wait: float = 2.0
-
-    def __post_init__(self) -> None:
-        for name in ("workers", "max_connections", "backlog", "max_request", "max_decoded", "max_members", "budget"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"{name} must be at least 1, not {getattr(self, name)}")
-        for name in ("read_timeout", "idle_timeout", "busy_wait"):
-            value = float(getattr(self, name))
-            if not (value > 0 and math.isfinite(value)):
-                raise ValueError(f"{name} must be a positive number of seconds, not {getattr(self, name)}")
-        if self.budget < self.max_request + self.max_decoded:
-            raise ValueError(f"budget ({self.budget} bytes) must hold one whole request:"
-                             f" max_request + max_decoded = {self.max_request + self.max_decoded} bytes")
-
-
-# -- systemd ---------------------------------------------------------------------------
-
-
-def sd_notify(message: str) -> bool:
-    """Send one sd_notify message to $NOTIFY_SOCKET; False when not run by systemd or when
-    it cannot be delivered. Never blocks and never raises: a full or vanished notify socket
-    must not stall or kill the service."""
-    addr = os.environ.get("NOTIFY_SOCKET")
-    if not addr:
-        return False
-    if addr.startswith("@"):
-        addr = "\0" + addr[1:]  # abstract namespace
-    try:
-        with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as s:
-            s.setblocking(False)
-            s.connect(addr)
-            s.send(message.encode())
-    except OSError as exc:
-        log.warning("sd_notify %r not delivered: %s", message.split("\n")[0], exc)
-        return False
-    return True
-
-
-def watchdog_seconds() -> float | None:
-    """systemd's WatchdogSec for this process ($WATCHDOG_USEC, honouring $WATCHDOG_PID), or None."""
-    try:
-        usec = int(os.environ.get("WATCHDOG_USEC", "0"))
-    except ValueError:
-        return None
-    pid = os.environ.get("WATCHDOG_PID")
-    if usec <= 0 or (pid and pid.strip() != str(os.getpid())):
-        return None
-    return usec / 1e6
-
-
-# -- the socket's owner ------------------------------------------------------------------
-
-
-class SocketClaim:
-    """Exclusive ownership of a socket path: an ``flock`` on ``PATH.lock`` (holding this
-    process's pid) and a connect probe of ``PATH``.
-
-    Raises:
-        ServiceError: the socket directory is missing, the path is too long, the lock is
-            held by another process, a server answers at ``PATH``, or ``PATH`` is not a
-            socket. Each message names the path.
-    """
-
-    def __init__(self, path: str | Path) -> None:
-        self.path = Path(path)
-        self.lock_path = self.path.with_name(self.path.name + ".lock")
-        self._fd: int | None = None
-        self._ino: tuple[int, int] | None = None
-        parent = self.path.parent
-        if not parent.is_dir():
-            raise ServiceError(f"socket directory {parent} does not exist (socket {self.path})"
-                               if not parent.exists() else f"{parent} is not a directory (socket {self.path})")
-        if len(os.fsencode(self.path)) > _SUN_PATH_MAX:
-            raise ServiceError(f"socket path {self.path} is {len(os.fsencode(self.path))} bytes,"
-                               f" over the {_SUN_PATH_MAX}-byte limit of a Unix socket")
-        self._lock()
-        try:
-            self._probe()
-        except BaseException:
-            self.release()
-            raise
-
-    def _lock(self) -> None:
-        for _ in range(10):
-            try:
-                fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC | os.O_NOFOLLOW, 0o660)
-            except OSError as exc:
-                raise ServiceError(f"cannot open lock file {self.lock_path}: {exc.strerror or exc}") from None
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except OSError as exc:
-                holder = _read_pid(fd)
-                os.close(fd)
-                if exc.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
-                    who = f"pid {holder}" if holder else "another process"
-                    raise ServiceError(f"{self.path} is in use: another omniunet-serve ({who}) holds"
-                                       f" {self.lock_path}") from None
-                raise ServiceError(f"cannot lock {self.lock_path}: {exc.strerror or exc}") from None
-            try:  # the file we locked must still be the one at the path (a releaser unlinks it)
-                same = os.stat(self.lock_path, follow_symlinks=False).st_ino == os.fstat(fd).st_ino
-            except FileNotFoundError:
-                same = False
-            if same:
-                os.ftruncate(fd, 0)
-                os.write(fd, f"{os.getpid()}\n".encode())
-                self._fd = fd
-                return
-            os.close(fd)
-        raise ServiceError(f"cannot lock {self.lock_path}: it keeps being replaced")
-
-    def _probe(self) -> bool:
-        """True when a stale socket is at the path, False when nothing is.
-
-        Raises:
-            ServiceError: a server answers there, or the path is not a socket.
-        """
-        try:
-            st = os.lstat(self.path)
-        except FileNotFoundError:
-            return False
-        except OSError as exc:
-            raise ServiceError(f"cannot inspect {self.path}: {exc.strerror or exc}") from None
-        if not stat.S_ISSOCK(st.st_mode):
-            raise ServiceError(f"{self.path} exists and is not a socket; not replacing it")
-        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
-            s.setblocking(False)
-            err = s.connect_ex(str(self.path))
-        if err in (0, errno.EAGAIN, errno.EWOULDBLOCK, errno.EINPROGRESS):
-            raise ServiceError(f"{self.path} is live: a server answers there without holding {self.lock_path};"
-                               " refusing to take it over")
-        if err == errno.ENOENT:
-            return False
-        if err == errno.ECONNREFUSED:
-            return True
-        raise ServiceError(f"cannot probe {self.path}: {os.strerror(err)}")
-
-    def bind(self, backlog: int) -> socket.socket:
-        """The listening socket at the path (a stale socket there is replaced).
-
-        Raises:
-            ServiceError: the path cannot be bound (its reason and the path).
-        """
-        if self._fd is None:
-            raise ServiceError(f"the claim on {self.path} was released")
-        if self._probe():
-            log.info("replacing the stale socket %s", self.path)
-            try:
-                self.path.unlink()
-            except FileNotFoundError:
-                pass
-        sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-        try:
-            sock.bind(str(self.path))
-            st = os.lstat(self.path)
-            self._ino = (st.st_dev, st.st_ino)
-            os.chmod(self.path, 0o660)
-            sock.listen(backlog)
-            sock.setblocking(False)
-        except OSError as exc:
-            sock.close()
-            self.remove_socket()
-            raise ServiceError(f"cannot listen on {self.path}: {exc.strerror or exc}") from None
-        return sock
-
-    def remove_socket(self) -> None:
-        """Unlink the socket this claim bound (only that one)."""
-        if self._ino is None:
-            return
-        try:
-            st = os.lstat(self.path)
-            if (st.st_dev, st.st_ino) == self._ino:
-                self.path.unlink()
-        except FileNotFoundError:
-            pass
-        except OSError as exc:
-            log.warning("cannot remove %s: %s", self.path, exc)
-        self._ino = None
-
-    def release(self) -> None:
-        """Remove the socket and the lock file, and drop the lock. Safe to call again."""
-        self.remove_socket()
-        if self._fd is None:
-            return
-        try:
-            if os.stat(self.lock_path, follow_symlinks=False).st_ino == os.fstat(self._fd).st_ino:
-                os.unlink(self.lock_path)
-        except OSError:
-            pass
-        os.close(self._fd)
-        self._fd = None
-
-    @property
-    def held(self) -> bool:
-        return self._fd is not None
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.release()
-
-
-def _read_pid(fd: int) -> int | None:
-    try:
-        text = os.pread(fd, 32, 0).decode().strip()
-        return int(text) if text else None
-    except (OSError, ValueError):
-        return None
-
-
-# -- one request -------------------------------------------------------------------------
 
 
 def answer(seg: Segmenter, req: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -370,48 +130,6 @@ def _encode(reply: dict[str, np.ndarray]) -> bytes:
 
 
 # -- bookkeeping -------------------------------------------------------------------------
-
-
-class _Budget:
-    """Bytes held for requests in flight: reserved before they are held, released after."""
-
-    def __init__(self, total: int, on_release) -> None:
-        self.total = total
-        self.used = 0
-        self.peak = 0
-        self._cond = threading.Condition()
-        self._on_release = on_release
-
-    def try_acquire(self, n: int) -> bool:
-        with self._cond:
-            if self.used + n > self.total:
-                return False
-            self._take(n)
-            return True
-
-    def acquire(self, n: int, timeout: float) -> bool:
-        with self._cond:
-            if not self._cond.wait_for(lambda: self.used + n <= self.total, timeout):
-                return False
-            self._take(n)
-            return True
-
-    def force(self, n: int) -> None:
-        """Reserve past the budget (a reply: bounded by the model's size)."""
-        with self._cond:
-            self._take(n)
-
-    def _take(self, n: int) -> None:
-        self.used += n
-        self.peak = max(self.peak, self.used)
-
-    def release(self, n: int) -> None:
-        if n <= 0:
-            return
-        with self._cond:
-            self.used -= n
-            self._cond.notify_all()
-        self._on_release()
 
 
 class _Busy(Exception):
@@ -479,7 +197,7 @@ class Server:
         self._wake_r, self._wake_w = socket.socketpair()
         self._wake_r.setblocking(False)
         self._wake_w.setblocking(False)
-        self.budget = _Budget(self.limits.budget, self._wake)
+        self.budget = Budget(self.limits.budget, self._wake)
         self._jobs: queue.Queue[_Job | None] = queue.Queue()
         self._done: collections.deque = collections.deque()
         self._lock = threading.Lock()
