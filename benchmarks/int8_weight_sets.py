@@ -20,8 +20,8 @@ and JSON-writes for each set:
 * export time (FP32 export + verification, and the INT8 lowering with its search) and peak RSS
   (of calibration, and of the whole lowering).
 
-Peak RSS is the kernel's high-water mark (``VmHWM``), reset before each phase through
-``/proc/self/clear_refs``.
+Peak RSS is the kernel's high-water mark (``VmHWM``), restarted before each phase through
+``/proc/self/clear_refs`` (:func:`omniunet_export.int8_search.reset_peak_rss`).
 """
 
 from __future__ import annotations
@@ -39,20 +39,6 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def _peak_reset() -> None:
-    try:
-        Path("/proc/self/clear_refs").write_text("5")
-    except OSError:
-        pass
-
-
-def _peak_mb() -> float:
-    for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith("VmHWM:"):
-            return int(line.split()[1]) / 1024
-    return float("nan")
-
-
 def interleaved_ms(paths: dict[str, Path], frame, runs: int) -> dict[str, float]:
     from omniunet_export.int8_search import latency_ms
 
@@ -63,7 +49,12 @@ def run_set(name: str, args, cfg, work: Path) -> dict[str, object]:
     import torch
     from omniunet_export import precision, weights
     from omniunet_export.exporter import export_onnx
-    from omniunet_export.int8_search import Int8Options, search_int8
+    from omniunet_export.int8_search import (
+        Int8Options,
+        peak_rss_mb,
+        reset_peak_rss,
+        search_int8,
+    )
 
     t0 = time.perf_counter()
     sd = weights.weight_set(name, cfg, args.seed)
@@ -73,13 +64,13 @@ def run_set(name: str, args, cfg, work: Path) -> dict[str, object]:
     t_weights = time.perf_counter() - t0
 
     fp32 = work / f"{name}_fp32.onnx"
-    _peak_reset()
+    reset_peak_rss()
     t0 = time.perf_counter()
     export_onnx(ckpt, fp32, height=args.height, width=args.width, verify=True)
     t_fp32 = time.perf_counter() - t0
-    rss_fp32 = _peak_mb()
+    rss_fp32 = peak_rss_mb()
 
-    _peak_reset()
+    reset_peak_rss()
     t0 = time.perf_counter()
     calib, held = precision.gate_frames(fp32, args.height, args.width)
     target = precision.MIN_AGREEMENT["int8"] if args.target is None else args.target
@@ -87,7 +78,7 @@ def run_set(name: str, args, cfg, work: Path) -> dict[str, object]:
     int8 = work / f"{name}_int8.onnx"
     report = search_int8(fp32, int8, calib, held, target, options)
     t_int8 = time.perf_counter() - t0
-    rss_int8 = _peak_mb()
+    rss_int8 = peak_rss_mb()
 
     lat = interleaved_ms({"fp32": fp32, "int8": int8}, held[0], args.runs)
     final, full = report.final, report.full
@@ -161,6 +152,7 @@ def main(argv: list[str] | None = None) -> int:
         lg = logging.getLogger(name)
         lg.addHandler(handler)
         lg.setLevel(logging.INFO)
+        lg.propagate = False
 
     from omniunet_export.model import OmniUnetConfig
 

@@ -26,7 +26,8 @@ def build_parser() -> argparse.ArgumentParser:
                    " untrained, at 72x104 on the small rig; exported once into the model cache)")
     p.add_argument("--calibration", type=Path, help="calibration JSON (default: the small rig or MaRTA, by model size)")
     p.add_argument("--frames", type=int, default=10_000)
-    p.add_argument("--warmup", type=int, default=100, help="frames left out of the first latency window")
+    p.add_argument("--warmup", type=int, help="frames left out of the first latency window (default: 100, or a"
+                   " tenth of a shorter run)")
     add_device(p, default="cpu")
     p.add_argument("--json", type=Path, help="write the full report (RSS samples, every latency) here")
     p.add_argument("--max-rss-growth", type=float, default=MAX_RSS_GROWTH_PCT, metavar="PCT",
@@ -42,6 +43,12 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.frames < 20:
         print("omniunet-soak: --frames must be at least 20", file=sys.stderr)
+        return 2
+    if args.warmup is None:
+        args.warmup = min(100, args.frames // 10)
+    if not 0 <= args.warmup <= args.frames - 10:
+        print(f"omniunet-soak: --warmup must be 0..{args.frames - 10} for {args.frames} frames (10 measured at least)",
+              file=sys.stderr)
         return 2
     try:
         try:

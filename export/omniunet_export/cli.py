@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 
 from omniunet_edge.contract import DEFAULT_HEIGHT, DEFAULT_OPSET, DEFAULT_WIDTH, PRECISIONS
+from omniunet_edge.cli.common import setup_logging
 from omniunet_edge.errors import OmniUnetError
 
 
@@ -92,11 +93,7 @@ def main(argv: list[str] | None = None) -> int:
         return check_only(args.checkpoint)
     if (args.checkpoint is None) == (not args.untrained):
         parser.error("give a CHECKPOINT or --untrained (exactly one)")
-    handler = logging.StreamHandler(sys.stderr)
-    handler.setFormatter(logging.Formatter("%(message)s"))
-    ours = logging.getLogger("omniunet_export")
-    ours.addHandler(handler)
-    ours.setLevel(logging.INFO)
+    setup_logging(logging.INFO)
     try:
         from .exporter import export_onnx
     except ImportError as exc:
@@ -132,8 +129,11 @@ def main(argv: list[str] | None = None) -> int:
 
 def check_only(path: Path) -> int:
     """Print the TensorRT readiness report; 0 when ready, 1 when not (or unreadable)."""
-    from .tensorrt_check import check_tensorrt
-
+    try:
+        from .tensorrt_check import check_tensorrt
+    except ImportError as exc:
+        print(f"omniunet-export: needs the export extra (pip install 'omniunet-edge[export]'): {exc}", file=sys.stderr)
+        return 1
     try:
         report = check_tensorrt(path)
     except OmniUnetError as exc:

@@ -29,7 +29,7 @@ Everything goes through ``onnxruntime.quantization`` (1.32):
    quantised QDQ graph with each quantised node input behind a run-time flag, so a candidate
    costs one run per frame of one session instead of a ``quantize_static`` call and a new
    session (on the reduced architecture it gives the real graphs' agreement to 0.2 % or
-   better). Sensitivity is measured, not guessed: the label disagreement on the first
+   better). Sensitivity is measured rather than estimated: the label disagreement on the first
    held-out frame when a unit alone is quantised; first each stage (``trunk.layers.N``, the
    tokenizers, each ``upK``), then one by one the blocks of the stages costing at least
    :data:`EXPAND_RATIO` of the worst stage (the others stay whole units). ``ranking="sqnr"``
@@ -40,17 +40,20 @@ Everything goes through ``onnxruntime.quantization`` (1.32):
    networks (it puts the deep, low-resolution stages first, where the high-resolution
    ones flip the labels).
 
-   The k most sensitive units are kept in FP32 for k = 1, 2, 4, ... until the target holds
-   (a failing candidate stops at the first frame that makes the target unreachable), then k
-   is bisected down to the smallest that holds. Parts of the kept groups that the target does
+   The k most sensitive units are kept in FP32 for k = 1, 2, 4, ... until the target plus
+   :data:`SIM_MARGIN` holds (a failing candidate stops at the first frame that makes it
+   unreachable), then k is bisected down to the smallest that holds; a unit that would take
+   the FP32 nodes past the cap (a whole unranked stage) is passed over for the next ones. Parts of the kept groups that the target does
    not need (a block's MLP or attention, a decoder stage's up-convolution or convolutions) are
    quantised again, at most :data:`PRUNE_TRIALS` tries. The answer is then built for real
    (``quantize_static`` with ``nodes_to_exclude``, from the cached ranges) and measured on the
-   held-out frames; should it miss, the next units are added. At most
-   :data:`MAX_KEPT_FRACTION` of the groups may stay FP32, and the search stops when its time
-   budget (:data:`SEARCH_BUDGET_S`, from the end of the first calibration) is spent.
+   held-out frames; should it miss, the pruned parts come back, then the next units. At most
+   :data:`MAX_KEPT_FRACTION` of the quantisable nodes may stay FP32, and the method choice and
+   search stop when their time budget (:data:`SEARCH_BUDGET_S` from the end of the first
+   calibration) is spent.
 4. **Cost.** The latency of the FP32, fully quantised and final graphs (median of
-   :data:`LATENCY_RUNS` interleaved runs, one process) and what each kept group costs: the
+   :data:`LATENCY_RUNS` interleaved runs, two graphs at a time, one process) and what each
+   kept group costs: the
    time of its nodes in the final graph less that in the fully quantised one (ORT's
    profiler; the Q/DQ nodes between groups count only in the totals).
 
@@ -97,7 +100,7 @@ HISTOGRAM_FRAMES = 4
 HISTOGRAM_BINS = 512
 ENTROPY_QUANTIZED_BINS = 128
 PERCENTILE = 99.999
-#: At most this fraction of the quantisable groups may stay FP32.
+#: At most this fraction of the quantisable nodes may stay FP32.
 MAX_KEPT_FRACTION = 0.5
 #: Seconds the method choice and search may take after the first calibration.
 SEARCH_BUDGET_S = 360.0
@@ -105,6 +108,9 @@ LATENCY_RUNS = 3
 #: Held-out frames the sensitivity ranking runs on (the first ones).
 RANKING_FRAMES = 1
 RANKINGS = ("measured", "sqnr")
+#: The simulation must clear the target by this much (it differs from the real graphs by
+#: up to 0.2 % of labels, mostly less) before a real graph is built.
+SIM_MARGIN = 0.001
 #: At most this many simulated trials re-quantise parts of the kept groups.
 PRUNE_TRIALS = 6
 #: A stage's blocks are ranked one by one when the stage alone costs at least this fraction
@@ -192,6 +198,7 @@ class Int8Report:
     #: Ranked unit -> its groups (a unit is a group, or a whole stage whose blocks were not ranked).
     units: dict[str, tuple[str, ...]] = field(default_factory=dict)
     searched: bool = False
+    #: Nodes the search may keep in FP32 at most.
     max_kept: int = 0
     budget_spent: bool = False
     simulated_runs: int = 0
@@ -253,7 +260,8 @@ class Int8Report:
             sims = sum(t.simulated for t in self.trials)
             reals = sum(not t.simulated and bool(t.fp32) for t in self.trials)
             tail = (f"; the mixed-precision search ({len(self.groups)} groups ranked by {self.ranking_kind} sensitivity,"
-                    f" up to {self.max_kept} kept in FP32, {sims} simulated and {reals} real trials"
+                    f" up to {self.max_kept} of {sum(map(len, self.groups.values()))} nodes in FP32,"
+                    f" {sims} simulated and {reals} real trials"
                     f"{', time budget spent' if self.budget_spent else ''})")
             if best is not None:
                 n_groups = len(self.kept_by_group(best.fp32))
@@ -408,15 +416,10 @@ def latency_ms(paths: dict[str, Path], frame: Frame, runs: int = LATENCY_RUNS) -
     return {k: statistics.median(v) for k, v in times.items()}
 
 
-def _peak_rss_reset() -> bool:
-    try:
-        Path("/proc/self/clear_refs").write_text("5")
-        return True
-    except OSError:
-        return False
+_peak_before_reset = 0.0
 
 
-def _peak_rss_mb() -> float:
+def _hwm_mb() -> float:
     try:
         for line in Path("/proc/self/status").read_text().splitlines():
             if line.startswith("VmHWM:"):
@@ -426,6 +429,36 @@ def _peak_rss_mb() -> float:
     import resource
 
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def _peak_rss_reset() -> bool:
+    """Restart the kernel's RSS high-water mark (``/proc/self/clear_refs``), remembering the
+    peak so far for :func:`peak_rss_mb`; False where it cannot be reset."""
+    global _peak_before_reset
+    _peak_before_reset = max(_peak_before_reset, _hwm_mb())
+    try:
+        Path("/proc/self/clear_refs").write_text("5")
+        return True
+    except OSError:
+        return False
+
+
+def _peak_rss_mb() -> float:
+    """Peak RSS since the last :func:`_peak_rss_reset`."""
+    return _hwm_mb()
+
+
+def reset_peak_rss() -> None:
+    """Start measuring :func:`peak_rss_mb` from now."""
+    global _peak_before_reset
+    _peak_rss_reset()
+    _peak_before_reset = 0.0
+
+
+def peak_rss_mb() -> float:
+    """Peak RSS (MB) of this process since :func:`reset_peak_rss`, across the resets the
+    calibration makes to measure itself."""
+    return max(_peak_before_reset, _hwm_mb())
 
 
 # ---------------------------------------------------------------------------------------
@@ -795,6 +828,10 @@ class Simulation:
         path.unlink(missing_ok=True)
         self.runs = 0
 
+    def close(self) -> None:
+        """Release the session (and its memory)."""
+        self.session = None
+
     def flags(self, fp32: Sequence[str]) -> np.ndarray:
         """Every node quantised but those in ``fp32``."""
         keep = set(fp32)
@@ -919,7 +956,7 @@ def search_int8(fp32_path: Path, out_path: Path, calibration: Sequence[Frame], h
             report.method, report.full = base.method, base
             found = _search(fp32_path, graphs[base.method], base.method, held, target, opts, report, budget, work,
                             lambda nodes, path: real(base.method, nodes, path))
-            if found is not None:
+            if found is not None and (found[0].mean >= target or found[0].mean > report.final.mean):
                 report.final, final_path = found
 
         # 4. Latency, and what keeping each group in FP32 costs.
@@ -936,7 +973,7 @@ def search_int8(fp32_path: Path, out_path: Path, calibration: Sequence[Frame], h
 def _search(fp32_path: Path, qdq_path: Path, method: str, held: HeldOut, target: float, opts: Int8Options,
             report: Int8Report, budget: _Budget, work: Path,
             real: Callable[[Sequence[str], Path], Trial]) -> tuple[Trial, Path] | None:
-    """Steps 3 of the module docstring; returns the best real trial and its graph (None if
+    """Step 3 of the module docstring; returns the best real trial and its graph (None if
     none was made)."""
     clock = budget.clock
     t0 = clock()
@@ -944,11 +981,14 @@ def _search(fp32_path: Path, qdq_path: Path, method: str, held: HeldOut, target:
     names = list(groups)
     nodes = [n for g in names for n in groups[g]]
     weight_sizes = _weight_sizes(fp32_path, nodes)
+    goal = target + SIM_MARGIN  # what the simulation must show
     sim = Simulation(fp32_path, qdq_path, nodes, held, work)
     report.timings_s["switchable graph"] = clock() - t0
 
-    def simulate(fp32_nodes: Sequence[str], frames: Sequence[int] | None = None, early: bool = True) -> Trial:
-        per = sim.per_frame(fp32_nodes, frames, target if early and frames is None else None)
+    def simulate(fp32_nodes: Sequence[str], frames: Sequence[int] | None = None) -> Trial:
+        """All held-out frames (stopping once the target is out of reach) and recorded as a
+        trial; or the ``frames`` given, for the ranking."""
+        per = sim.per_frame(fp32_nodes, frames, goal if frames is None else None)
         trial = Trial(method, tuple(fp32_nodes), per, simulated=True)
         if frames is None:
             report.trials.append(trial)
@@ -956,7 +996,7 @@ def _search(fp32_path: Path, qdq_path: Path, method: str, held: HeldOut, target:
         return trial
 
     def meets(t: Trial) -> bool:
-        return len(t.per_frame) == len(held.frames) and t.mean >= target
+        return len(t.per_frame) == len(held.frames) and t.mean >= goal
 
     # Rank: each stage alone quantised, then the blocks of the stages that matter.
     t1 = clock()
@@ -1008,11 +1048,16 @@ def _search(fp32_path: Path, qdq_path: Path, method: str, held: HeldOut, target:
     report.timings_s["ranking"] = clock() - t1
     log.info("int8: most sensitive (%s): %s", report.ranking_kind,
              ", ".join(f"{g} ({s:.4g})" for g, s in report.ranking[:6]))
-    ranked = [u for u, _ in report.ranking]
-    report.max_kept = max(1, int(MAX_KEPT_FRACTION * len(names)))
-    counts = np.cumsum([len(units[u]) for u in ranked]) if ranked else np.array([], int)
-    k_max = max(1, int(np.searchsorted(counts, report.max_kept, side="right")))
-    k_max = min(k_max, len(ranked))
+    # In rank order, the units that fit under the cap together (a whole stage too big to fit
+    # is passed over for the smaller units after it).
+    report.max_kept = max(1, int(MAX_KEPT_FRACTION * len(nodes)))
+    ranked, total = [], 0
+    for u, _ in report.ranking:
+        size = sum(len(groups[g]) for g in units[u])
+        if total + size <= report.max_kept:
+            ranked.append(u)
+            total += size
+    k_max = len(ranked)
 
     def prefix(k: int) -> list[str]:
         return [n for u in ranked[:k] for g in units[u] for n in groups[g]]
@@ -1053,6 +1098,8 @@ def _search(fp32_path: Path, qdq_path: Path, method: str, held: HeldOut, target:
             if rest and rest != chosen and meets(simulate(rest)):
                 chosen = rest
     report.timings_s["simulated search"] = clock() - t2
+    report.simulated_runs = sim.runs
+    sim.close()  # its session holds FP32 and INT8 weights and an FP32-sized arena
 
     # Build it for real; add units while the real graph misses.
     t3 = clock()
@@ -1062,18 +1109,19 @@ def _search(fp32_path: Path, qdq_path: Path, method: str, held: HeldOut, target:
         if k_best is not None:
             path = work / f"real_{k_best}.onnx"
             out = (real(prefix(k_best), path), path)
-    else:
-        k, attempt = hi, 0
-        while True:
-            path = work / f"real_{attempt}.onnx"
-            trial = real(chosen, path)
+    else:  # the pruned answer, then the unpruned one, then one more unit at a time
+        attempts = [chosen] + ([prefix(hi)] if chosen != prefix(hi) else [])
+        attempts += [prefix(k) for k in range(hi + 1, k_max + 1)]
+        for i, candidate in enumerate(attempts):
+            if i and budget.spent:
+                report.budget_spent = True
+                break
+            path = work / f"real_{i}.onnx"
+            trial = real(candidate, path)
             if out is None or trial.mean > out[0].mean:
                 out = (trial, path)
-            if trial.mean >= target or k >= k_max or budget.spent:
+            if trial.mean >= target:
                 break
-            k, attempt = k + 1, attempt + 1
-            added = {n for g in units[ranked[k - 1]] for n in groups[g]}
-            chosen = sorted(set(chosen) | added, key=nodes.index)
     report.timings_s["real check"] = clock() - t3
     return out
 
@@ -1161,15 +1209,17 @@ def group_times_ms(times: dict[str, float], groups: dict[str, tuple[str, ...]]) 
 
 def _measure_costs(fp32_path: Path, full_path: Path, final_path: Path, report: Int8Report, held: HeldOut,
                    caches: dict[str, Path], opts: Int8Options, budget: _Budget, work: Path) -> None:
-    """Latency of the FP32, fully quantised and final graphs (interleaved), and what each kept
-    group costs: its nodes' time in the final graph minus in the fully quantised one (ORT's
-    profiler; the Q/DQ nodes between groups count in the totals only)."""
+    """Latency of the FP32, fully quantised and final graphs (FP32 and full interleaved, then
+    full and final; the final figure is the full one plus the second pair's difference), and
+    what each kept group costs: its nodes' time in the final graph less that in the fully
+    quantised one (ORT's profiler; the Q/DQ nodes between groups count in the totals only)."""
     t0 = budget.clock()
-    paths = {"fp32": fp32_path, "int8 full": full_path}
     kept = report.kept
+    # Two sessions at a time (three FP32-sized arenas at 720x900 would be a few GB more).
+    report.latency_ms = latency_ms({"fp32": fp32_path, "int8 full": full_path}, held.frames[0])
     if kept:
-        paths["int8"] = final_path
-    report.latency_ms = latency_ms(paths, held.frames[0])
+        pair = latency_ms({"int8 full": full_path, "int8": final_path}, held.frames[0])
+        report.latency_ms["int8"] = pair["int8"] + report.latency_ms["int8 full"] - pair["int8 full"]
     if kept:
         sub = {g: report.groups[g] for g in kept}
         final = group_times_ms(node_times_ms(final_path, held.frames[0]), sub)

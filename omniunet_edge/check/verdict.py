@@ -123,7 +123,7 @@ def judge(summary: dict, *, precision: str, primary: str, fallback: dict | None,
     else:
         ok = latency_p99_ms <= budget_ms
         out.append(Criterion("latency", PASSED if ok else FAILED,
-                             f"warm p99 {latency_p99_ms:.3g} ms {'<=' if ok else 'above'} the budget {budget_ms:g} ms",
+                             f"warm p99 {latency_p99_ms:.1f} ms {'<=' if ok else 'above'} the budget {budget_ms:g} ms",
                              latency_p99_ms, budget_ms))
     return out
 

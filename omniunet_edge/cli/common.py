@@ -115,16 +115,22 @@ def add_calibration(p: argparse.ArgumentParser) -> None:
 
 
 def setup_logging(level: int = logging.INFO) -> None:
-    """``LEVEL: message`` on stderr for the project's loggers; safe to call again (the
-    handler follows ``sys.stderr`` as it is now, so an embedding process or a test that
-    swapped it gets the lines)."""
+    """``LEVEL: message`` on stderr for the project's loggers, at ``level``; other
+    libraries' at WARNING. A CLI is a process entry point, so this configures the root
+    logger: one handler (it follows ``sys.stderr`` as it is at each record), and a plain
+    stderr handler a library installed at import (onnxruntime's quantiser calls
+    ``logging.basicConfig``) is taken out, so no line prints twice. Safe to call again."""
+    root = logging.getLogger()
+    for h in list(root.handlers):
+        if type(h) is logging.StreamHandler and h.stream in (sys.stderr, sys.__stderr__):
+            root.removeHandler(h)
+    if not any(isinstance(h, _StderrHandler) for h in root.handlers):
+        handler = _StderrHandler()
+        handler.setFormatter(logging.Formatter("%(levelname)s: %(message)s"))
+        root.addHandler(handler)
+    root.setLevel(logging.WARNING)
     for name in LOGGERS:
-        logger = logging.getLogger(name)
-        logger.setLevel(level)
-        if not any(isinstance(h, _StderrHandler) for h in logger.handlers):
-            handler = _StderrHandler()
-            handler.setFormatter(logging.Formatter("%(levelname)s: %(message)s"))
-            logger.addHandler(handler)
+        logging.getLogger(name).setLevel(level)
 
 
 class _StderrHandler(logging.StreamHandler):

@@ -117,14 +117,13 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--registered describes frames given with --rgb/--depth/--thermal; the synthetic sample is raw")
     setup_logging(logging.INFO)
     from ..calibration import Calibration
-    from ..segmenter import Segmenter
 
     try:
         check_outputs(args)
         calibration = Calibration.load(args.calibration) if args.calibration else None
         if replay.wanted(args):
             model = args.model or ensure_untrained_model()
-            seg = Segmenter(model, device=args.device, calibration=calibration, depth_scale=args.depth_scale)
+            seg = _segmenter(model, args, calibration)
             if args.bag is not None and seg.calibration is None:
                 raise InputError(f"no calibration for a {seg.size[0]}x{seg.size[1]} model: a bag holds raw frames,"
                                  " give --calibration FILE (a rig that crops to that size)")
@@ -137,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
             depth = read_frame(args.depth, "depth") if args.depth else None
             thermal = read_frame(args.thermal, "thermal") if args.thermal else None
         model = args.model or ensure_untrained_model()
-        seg = Segmenter(model, device=args.device, calibration=calibration, depth_scale=args.depth_scale)
+        seg = _segmenter(model, args, calibration)
         source = "files"
         if not given:
             from ..sample import SYNTHETIC_NOTE, synthetic_scene
@@ -186,6 +185,19 @@ def main(argv: list[str] | None = None) -> int:
             print("flags: " + ", ".join(f"{k}={v}" for k, v in result.flags.items()))
         print("timings ms: " + ", ".join(f"{k} {v:.1f}" for k, v in result.timings.items()))
     return 0
+
+
+def _segmenter(model: Path, args: argparse.Namespace, calibration):
+    """The Segmenter of ``model`` with ``--calibration``, else the built-in rig of its size
+    (MaRTA at 720x900, the small test rig at 72x104), as omniunet-check, -bench and -soak
+    choose it."""
+    from ..sample import rig_for
+    from ..segmenter import Segmenter
+
+    seg = Segmenter(model, device=args.device, calibration=calibration, depth_scale=args.depth_scale)
+    if seg.calibration is None and (rig := rig_for(seg.size)) is not None:
+        seg = Segmenter(model, device=args.device, calibration=rig, depth_scale=args.depth_scale)
+    return seg
 
 
 def _progress(items):

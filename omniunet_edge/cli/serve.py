@@ -39,7 +39,8 @@ def build_parser() -> argparse.ArgumentParser:
     from ..serve.server import Limits
 
     d = Limits()
-    p = argparse.ArgumentParser(prog="omniunet-serve", description=__doc__.split("\n\n")[0].replace("``", ""))
+    p = argparse.ArgumentParser(prog="omniunet-serve", description="Keep one Segmenter warm behind a Unix socket, for systemd (Type=notify, watchdog);"
+                                " --prebuild builds the TensorRT engine and exits.")
     p.add_argument("--model", type=Path, required=True, help="exported .onnx")
     p.add_argument("--socket", type=Path, default=Path("/run/omniunet/omniunet.sock"),
                    help="Unix socket (its lock is SOCKET.lock); default %(default)s")

@@ -37,3 +37,13 @@ def test_cli_prints_the_verdict_and_strict_fails(small_onnx, tmp_path, capsys):
     # Bounds nothing can hold: --strict turns the verdict into the exit status.
     assert soak_cli.main([*args, "--max-p99-drift", "0", "--strict"]) == 1
     assert "FAIL" in capsys.readouterr().err
+
+
+def test_short_runs_take_a_shorter_warmup(small_onnx, tmp_path, capsys):
+    """--frames 50 used to end in an IndexError (the default 100-frame warm-up left no window)."""
+    SMALL_CALIBRATION.save(tmp_path / "rig.json")
+    base = ["--model", str(small_onnx), "--calibration", str(tmp_path / "rig.json"), "--no-progress"]
+    assert soak_cli.main([*base, "--frames", "50"]) == 0
+    assert json.loads(capsys.readouterr().out)["segmented"] == 49
+    assert soak_cli.main([*base, "--frames", "50", "--warmup", "45"]) == 2
+    assert "--warmup must be 0..40 for 50 frames" in capsys.readouterr().err

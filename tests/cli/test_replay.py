@@ -83,18 +83,28 @@ def test_untrained_output_is_stamped(untrained_small, cal_file, tmp_path, capsys
     assert UNTRAINED_STAMP.startswith("UNTRAINED")
 
 
+def test_the_built_in_rig_of_the_size_is_the_default(small_onnx, tmp_path, capsys):
+    """As omniunet-check, -bench and -soak: a 72x104 model runs on the synthetic sample of
+    the small rig without --calibration."""
+    assert cli.main(["--model", str(small_onnx), "-o", str(tmp_path / "t.png")]) == 0
+    assert cv2.imread(str(tmp_path / "t.png")).shape == (*SMALL_SIZE, 3)
+
+
 def test_trained_output_is_not_stamped(small_onnx, cal_file, tmp_path, capsys):
     out = tmp_path / "t.png"
     assert cli.main(["--model", str(small_onnx), "--calibration", str(cal_file), "-o", str(out)]) == 0
     assert "UNTRAINED" not in capsys.readouterr().out
 
 
-def test_messages_in_cli_terms(small_onnx, tmp_path, capsys):
+def test_messages_in_cli_terms(small_onnx, small_state_dict, tmp_path, capsys):
     """No API vocabulary on the command line: a model without a rig names --calibration and
     --registered; a folder as --rgb says it is a folder; a checkpoint as --model says to export."""
+    from omniunet_export.exporter import export_onnx
+
     s = __import__("omniunet_edge.sample", fromlist=["x"]).synthetic_scene(SMALL_CALIBRATION)
     np.save(tmp_path / "rgb.npy", s.rgb)
-    assert cli.main(["--model", str(small_onnx), "--rgb", str(tmp_path / "rgb.npy")]) == 1
+    no_rig = export_onnx(small_state_dict, tmp_path / "m64.onnx", height=64, width=96, verify=False)  # no built-in rig
+    assert cli.main(["--model", str(no_rig), "--rgb", str(tmp_path / "rgb.npy")]) == 1
     err = capsys.readouterr().err
     assert "--calibration FILE" in err and "--registered" in err and "calibration=" not in err
     (tmp_path / "frames").mkdir()

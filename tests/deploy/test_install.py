@@ -43,6 +43,7 @@ def test_help_without_extras(script):
 
 @pytest.mark.parametrize("script,args,extra", [
     ("omniunet-export", ["--untrained", "-o", "{tmp}/m.onnx"], "export"),
+    ("omniunet-export", ["{tmp}/m.onnx", "--check-tensorrt"], "export"),
     ("omniunet-bench", ["--device", "cpu", "--model", "{tmp}/m.onnx"], "bench"),
     ("omniunet-soak", ["--frames", "20"], "export"),
     ("omniunet-segment", ["-o", "{tmp}/t.png"], "export"),

@@ -74,7 +74,8 @@ def test_search_reaches_a_target_full_quantisation_misses(auto, outlier_onnx, fr
     r = agreement.int8
     assert r.searched and r.met and r.method == "minmax" and set(r.methods) == {"minmax"}
     assert agreement.mean >= target > r.full.mean == full
-    assert 0 < len(r.kept) <= r.max_kept < len(r.groups)
+    n_nodes = sum(map(len, r.groups.values()))
+    assert 0 < len(r.kept) < len(r.groups) and 0 < len(r.kept_nodes) <= r.max_kept == n_nodes // 2
     assert set(r.kept_nodes) <= {n for ns in r.groups.values() for n in ns}
     # Ranked: every group once, alone or in a stage whose blocks were not ranked one by one.
     assert r.ranking_kind == "measured" and sorted(g for u, _ in r.ranking for g in r.units[u]) == sorted(r.groups)
@@ -102,7 +103,7 @@ def test_refusal_names_the_search_and_its_best(outlier_onnx, tmp_path):
     msg = str(exc.value)
     assert "\n" not in msg
     assert msg.startswith("int8 graph agrees with FP32 on ") and "(minmax calibration; tried minmax " in msg
-    assert "the mixed-precision search (21 groups ranked by measured sensitivity, up to 10 kept in FP32" in msg
+    assert "the mixed-precision search (21 groups ranked by measured sensitivity, up to 39 of 79 nodes in FP32" in msg
     assert "reached at best " in msg and msg.endswith("at least 100.00 % is required")
     best = float(msg.split("reached at best ")[1].split(" %")[0])
     full = float(msg.split("agrees with FP32 on ")[1].split(" %")[0])
