@@ -32,9 +32,13 @@ def test_records_without_peers_are_unchanged():
     """The key is only written when there are peers: old records round-trip byte for byte."""
     from pathlib import Path
 
-    for path in sorted((Path(bench.__file__).parent.parent / "results").glob("*.json")):
+    paths = sorted((Path(bench.__file__).parent.parent / "results").glob("*.json"))
+    assert paths
+    for path in paths:
         text = path.read_text()
-        assert "peers" not in json.loads(text) and BenchRecord.from_json(text).to_json() == text
+        rec = BenchRecord.from_json(text)
+        assert rec.to_json() == text and ("peers" in json.loads(text)) == bool(rec.peers)
+    assert any(not BenchRecord.from_json(p.read_text()).peers for p in paths)  # the records made before peers
 
 
 def test_unknown_peer():

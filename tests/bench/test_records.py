@@ -32,6 +32,9 @@ RESULTS = bench.RESULTS
 VARIANTS = HERE / "data" / "records"
 RECORDED = sorted(RESULTS.glob("*.json"))
 ALL = RECORDED + sorted(VARIANTS.glob("*.json"))
+#: The records whose text output was captured from the code before the typed records (the
+#: byte-identity proof); records made later have no golden text and are not compared.
+GOLDEN_RECORDS = [p for p in ALL if (GOLDEN / f"{p.stem}.txt").exists()]
 
 
 def test_results_are_there():
@@ -47,14 +50,15 @@ def test_round_trip_is_exact(path):
     assert BenchRecord.from_dict(rec.to_dict()) == rec
 
 
-@pytest.mark.parametrize("path", ALL, ids=lambda p: p.name)
+@pytest.mark.parametrize("path", GOLDEN_RECORDS, ids=lambda p: p.name)
 def test_format_table_is_byte_identical(path):
     assert bench.format_table(BenchRecord.from_json(path.read_text())) == (GOLDEN / f"{path.stem}.txt").read_text()
 
 
 @pytest.mark.parametrize(("directory", "golden"), [(RESULTS, "render_results.md"), (VARIANTS, "render_variants.md")])
 def test_readme_table_is_byte_identical(directory, golden):
-    assert table.render(table.load_records(directory)) + "\n" == (GOLDEN / golden).read_text()
+    records = [(n, r) for n, r in table.load_records(directory) if (GOLDEN / f"{Path(n).stem}.txt").exists()]
+    assert table.render(records) + "\n" == (GOLDEN / golden).read_text()
 
 
 def test_readme_table_is_current():
