@@ -38,7 +38,6 @@ import itertools
 import logging
 import math
 import os
-import time
 from collections.abc import Collection
 from contextlib import contextmanager
 from pathlib import Path
@@ -46,7 +45,6 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from . import contract
 from .calibration import MARTA, Calibration
 from .checks import (
     check_choice,
@@ -61,7 +59,7 @@ from .checks import (
     sensor_faults,
     with_missing,
 )
-from .errors import InputError, ModelError, OmniUnetError, one_line
+from .errors import InputError, ModelError
 from .flags import LATE, THERMAL_UNREGISTRABLE
 from .normalise import Normalised, normalise
 from .providers import CUDAConfig, TensorRTConfig
@@ -200,31 +198,9 @@ class Segmenter:
 
             scene = synthetic_scene(self.calibration)
             norm = self.prepare(scene.rgb, scene.depth, scene.thermal)
-            what = "the built-in synthetic sample"
-        else:
-            norm = Normalised(warmup_tensor(self.size), self._all_sensors(), {})
-            what = "the built-in warm-up tensor"
-        first = 0.0
-        for i in range(runs):
-            t0 = time.perf_counter()
-            try:
-                labels, confidence = self.session.run(norm.image, norm.modalities)
-            except ModelError:
-                raise
-            except OmniUnetError as exc:
-                raise ModelError(one_line(f"model {self.model_path.name} is refused: {exc} (at warm-up)")) from None
-            fault = self.session.output_fault(labels, confidence)
-            if i == 0:
-                first = (time.perf_counter() - t0) * 1e3
-            if fault is not None:
-                raise ModelError(one_line(
-                    f"model {self.model_path.name} is refused: at warm-up on {what} its output breaks the contract"
-                    f" ({fault.reason}; {fault.pixels} of {labels[0].size} pixels); every frame would be unusable"))
-        log.info("warm-up: first run %.0f ms on %s, output checked", first, self.providers[0])
-        return first
-
-    def _all_sensors(self) -> NDArray[np.float32]:
-        return np.array([1.0 if m in self.info.modalities else 0.0 for m in contract.MODALITIES], np.float32)
+            return self.session.warmup(runs, norm.image, norm.modalities, "at warm-up on the built-in synthetic sample")
+        checked = check_tensor(warmup_tensor(self.size), None, self.size, self.info.modalities)
+        return self.session.warmup(runs, checked.image, checked.modalities, "at warm-up on the built-in warm-up tensor")
 
     # -- per frame --------------------------------------------------------------------
 

@@ -196,26 +196,38 @@ class ModelSession:
         in [0, 1]. None when they hold."""
         return output_fault(labels, confidence, self.info.n_classes, (1, *self.size))
 
-    def warmup(self, runs: int = 1) -> float:
-        """Run blank inputs through the network (this is when TensorRT builds or loads its
-        engine) and check its outputs; returns the ms of the first run.
+    def warmup(self, runs: int = 1, image: NDArray[np.float32] | None = None,
+               modalities: NDArray[np.float32] | None = None, what: str = "on a blank input at warm-up") -> float:
+        """Run ``image`` (default: blank) through the network ``runs`` times (this is when
+        TensorRT builds or loads its engine) and check every output; returns the ms of the
+        first run. ``what`` says, in the refusal, which input and when.
 
         Raises:
-            ModelError: the outputs break the contract (``Segmenter.warmup`` checks the
-                built-in sample instead, through the whole pipeline).
+            ModelError: inference fails, or the output breaks the contract (labels >= the
+                class count, NaN/inf or out-of-range confidence): such a model would give
+                an unusable map for every frame.
         """
-        image = np.zeros((1, len(contract.CHANNELS), *self.size), dtype=np.float32)
+        if image is None:
+            image = np.zeros((1, len(contract.CHANNELS), *self.size), dtype=np.float32)
+        if modalities is None:
+            modalities = np.ones(len(contract.MODALITIES), dtype=np.float32)
         first = 0.0
         for i in range(max(1, runs)):
             t0 = time.perf_counter()
-            labels, confidence = self.run(image, np.ones(len(contract.MODALITIES), dtype=np.float32))
+            try:
+                labels, confidence = self.run(image, modalities)
+            except ModelError:
+                raise
+            except OmniUnetError as exc:
+                raise ModelError(one_line(f"model {self.path.name} is refused: {exc} (at warm-up)")) from None
             if i == 0:
                 first = (time.perf_counter() - t0) * 1e3
             fault = self.output_fault(labels, confidence)
             if fault is not None:
-                raise ModelError(one_line(f"model {self.path.name} is refused: on a blank input at warm-up its output"
-                                          f" breaks the contract ({fault.reason})"))
-        log.info("warm-up: first run %.0f ms on %s", first, self.providers[0])
+                raise ModelError(one_line(
+                    f"model {self.path.name} is refused: {what} its output breaks the contract"
+                    f" ({fault.reason}; {fault.pixels} of {labels[0].size} pixels); every frame would be unusable"))
+        log.info("warm-up: first run %.0f ms on %s, output checked", first, self.providers[0])
         return first
 
 

@@ -736,10 +736,9 @@ def serve(seg: Segmenter, socket_path: str | Path, stop: threading.Event | None 
 
 def _serve(server: Server, seg: Segmenter, stop: threading.Event, drain_timeout: float,
            watchdog_window: float | None) -> None:
-    first = server.call(seg.warmup, stop, drain_timeout)
+    server.call(seg.warmup, stop, drain_timeout)  # logs its first run
     if stop.is_set():
         return
-    log.info("warm: first run %.0f ms on %s", first, seg.providers[0])
     server.listen()
     lim = server.limits
     log.info("listening on %s (%s)", server.path, seg.providers[0])
