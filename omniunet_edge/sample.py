@@ -38,6 +38,22 @@ def rig_for(size: tuple[int, int]) -> Calibration | None:
     return next((c for c in (MARTA, SMALL_RIG) if c.output_size == tuple(size)), None)
 
 
+def rig_for_model(model_path) -> Calibration | None:
+    """The built-in rig of an exported model's input size, read from its metadata without
+    loading it (so a tool picks the rig before it builds the one session it needs). None
+    where no built-in rig fits, or the file is not an export this can read: the Segmenter
+    that loads it then says precisely what is wrong."""
+    from .contract import ModelInfo
+    from .engines import read_metadata
+    from .errors import ModelError
+
+    try:
+        info = ModelInfo.from_metadata(read_metadata(model_path))
+    except ModelError:
+        return None
+    return rig_for((info.height, info.width))
+
+
 @dataclass(frozen=True)
 class SampleFrames:
     rgb: NDArray[np.uint8]  # (H_d, W_d, 3) RGB

@@ -124,9 +124,7 @@ def _rate(args: argparse.Namespace, argv: list[str], host, profile) -> int:
     import math
 
     from omniunet_edge.calibration import Calibration
-    from omniunet_edge.contract import ModelInfo
-    from omniunet_edge.engines import read_metadata
-    from omniunet_edge.sample import rig_for
+    from omniunet_edge.sample import rig_for_model
     from omniunet_edge.segmenter import Segmenter
 
     from .bench import ort_device
@@ -135,8 +133,7 @@ def _rate(args: argparse.Namespace, argv: list[str], host, profile) -> int:
     if not (args.rate > 0 and math.isfinite(args.rate) and args.duration > 0 and math.isfinite(args.duration)):
         raise BenchError(f"--rate and --duration must be positive, got {args.rate:g} Hz for {args.duration:g} s")
     model = resolve_model(args)
-    info = ModelInfo.from_metadata(read_metadata(model))
-    rig = Calibration.load(args.calibration) if args.calibration else rig_for((info.height, info.width))
+    rig = Calibration.load(args.calibration) if args.calibration else rig_for_model(model)
     # Through the service, the local Segmenter only describes the model and supplies the rig.
     seg = Segmenter(model, device="cpu" if args.service else ort_device(profile), calibration=rig)
     record = run_rate(seg, args.rate, args.duration, host, argv, service=args.service)

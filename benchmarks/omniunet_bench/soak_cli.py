@@ -10,7 +10,7 @@ from pathlib import Path
 from omniunet_edge.calibration import Calibration
 from omniunet_edge.cli.common import add_device
 from omniunet_edge.errors import OmniUnetError
-from omniunet_edge.sample import rig_for
+from omniunet_edge.sample import rig_for_model
 from omniunet_edge.segmenter import Segmenter
 
 from .soak import MAX_P99_DRIFT, MAX_RSS_GROWTH_PCT, run_soak, small_model
@@ -58,12 +58,11 @@ def main(argv: list[str] | None = None) -> int:
                   f" the export extra (pip install 'omniunet-edge[export]'), or pass --model FILE.onnx: {exc}",
                   file=sys.stderr)
             return 1
-        seg = Segmenter(model, device=args.device)
-        cal = Calibration.load(args.calibration) if args.calibration else rig_for(seg.size)
-        if cal is None:
+        cal = Calibration.load(args.calibration) if args.calibration else rig_for_model(model)
+        seg = Segmenter(model, device=args.device, calibration=cal)
+        if seg.calibration is None:
             print(f"omniunet-soak: no built-in rig crops to {seg.size}; pass --calibration", file=sys.stderr)
             return 2
-        seg = Segmenter(model, device=args.device, calibration=cal)
         bar = None
         if not args.no_progress:
             from tqdm import tqdm

@@ -191,13 +191,11 @@ def _segmenter(model: Path, args: argparse.Namespace, calibration):
     """The Segmenter of ``model`` with ``--calibration``, else the built-in rig of its size
     (MaRTA at 720x900, the small test rig at 72x104), as omniunet-check, -bench and -soak
     choose it."""
-    from ..sample import rig_for
+    from ..sample import rig_for_model
     from ..segmenter import Segmenter
 
-    seg = Segmenter(model, device=args.device, calibration=calibration, depth_scale=args.depth_scale)
-    if seg.calibration is None and (rig := rig_for(seg.size)) is not None:
-        seg = Segmenter(model, device=args.device, calibration=rig, depth_scale=args.depth_scale)
-    return seg
+    return Segmenter(model, device=args.device, calibration=calibration or rig_for_model(model),
+                     depth_scale=args.depth_scale)
 
 
 def _progress(items):
