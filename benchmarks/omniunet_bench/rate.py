@@ -32,6 +32,7 @@ import numpy as np
 
 from .host import Host
 from .profiles import BenchError
+from .workers import _peak_rss_mb
 
 RATE_SCHEMA = "omniunet-bench-rate/1"
 RATE_RESULTS = Path(__file__).resolve().parent.parent / "results" / "rate"
@@ -173,16 +174,6 @@ def summarize_rate(run: dict) -> dict:
         "jitter_std_ms": float(gaps.std()) if gaps.size else None,
         "jitter_max_ms": float(np.abs(gaps - run["period_s"] * 1e3).max()) if gaps.size else None,
     }
-
-
-def _peak_rss_mb() -> float:
-    try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith("VmHWM:"):
-                return int(line.split()[1]) / 1024.0
-    except OSError:
-        pass
-    return 0.0
 
 
 def run_rate(seg, rate_hz: float, duration_s: float, host: Host, argv: list[str], *,
