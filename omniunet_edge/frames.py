@@ -166,14 +166,9 @@ def read_frame(path: Path, kind: str) -> NDArray:
     """
     path = Path(path)
     suffix = path.suffix.lower()
-    if path.is_dir():
-        raise InputError(f"{kind} file {path} is not a regular file (a directory): give one frame file"
-                         " (a folder of frames is replayed with omniunet-segment --frames DIR)")
-    if not path.exists() and not path.is_symlink():
-        raise InputError(f"{kind} file {path} does not exist")
+    data = read_bytes(path, f"{kind} file")  # first: a missing file or a folder is said as such
     if suffix not in (".npy", ".csv", *IMAGE_SUFFIXES):
         raise InputError(f"{kind} file {path}: unsupported format {suffix or '(none)'}; use PNG, JPG, CSV or NPY")
-    data = read_bytes(path, f"{kind} file")
     if suffix == ".npy":
         return _read_npy(path, kind, data)
     if suffix == ".csv":
