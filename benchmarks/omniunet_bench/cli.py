@@ -108,15 +108,21 @@ def main(argv: list[str] | None = None) -> int:
         if peer.skipped is not None:
             print(f"omniunet-bench: peer {peer.name} skipped: {peer.skipped}", file=sys.stderr)
     print(format_table(record))
+    _save(args, record, write_record)
+    return 0
+
+
+def _save(args: argparse.Namespace, record, write) -> None:
+    """``--json`` and ``--record`` (``write`` puts it under ``benchmarks/results/``) of
+    either kind of record; the README's tables are regenerated from all of them."""
     if args.json:
         args.json.write_text(record.to_json())
     if args.record:
         from .table import update_readme
 
-        path = write_record(record)
+        path = write(record)
         update_readme()
-        print(f"recorded {path}; benchmarks/README.md table regenerated")
-    return 0
+        print(f"recorded {path}; benchmarks/README.md tables regenerated")
 
 
 def _rate(args: argparse.Namespace, argv: list[str], host, profile) -> int:
@@ -138,14 +144,7 @@ def _rate(args: argparse.Namespace, argv: list[str], host, profile) -> int:
     seg = Segmenter(model, device="cpu" if args.service else ort_device(profile), calibration=rig)
     record = run_rate(seg, args.rate, args.duration, host, argv, service=args.service)
     print(record.line())
-    if args.json:
-        args.json.write_text(record.to_json())
-    if args.record:
-        from .table import update_readme
-
-        path = write_rate_record(record)
-        update_readme()
-        print(f"recorded {path}; benchmarks/README.md tables regenerated")
+    _save(args, record, write_rate_record)
     return 0
 
 
