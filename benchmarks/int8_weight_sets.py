@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/int8_weight_sets.py [--height 720 --width 900] [--sets timm,kaiming,outlier]
         [--seed 0] [--small] [--target 0.99] [--calibration auto] [--no-search] [--budget S] [--runs 5]
-        [--json OUT.json]
+        [--json OUT.json] [--keep DIR]        (default OUT: benchmarks/results/int8/STAMP_weight_sets_HxW.json)
 
 For each weight set of :mod:`omniunet_export.weights` (the published architecture; ``--small``:
 the reduced test one, at the small rig's 72x104 unless a size is given) it writes the checkpoint
@@ -13,12 +13,19 @@ and the search; what ``lower_precision`` would refuse is reported instead of rai
 and JSON-writes for each set:
 
 * label agreement with FP32 on the gate's held-out frames, mean and worst, fully quantised and
-  final, and whether the gate's target is met;
+  final, and whether the gate's target is met; where full quantisation misses it, also with
+  8-bit weights alone (activations in FP32: what the weights spend of the target);
 * ms/frame of the FP32 and the final INT8 graph (``--runs`` interleaved runs, one process,
   median);
+* with ``--fp16`` (default on): the FP16 graph's agreement, against its gate's 99.5 %, and
+  time, interleaved with the others;
 * the nodes kept in FP32, by group, and what each group costs;
 * export time (FP32 export + verification, and the INT8 lowering with its search) and peak RSS
   (of calibration, and of the whole lowering).
+
+``--keep DIR`` keeps each set's checkpoint (``SET.pt``) and graphs (``SET_fp32.onnx``,
+``SET_int8.onnx``, the refused one too) there, for ``omniunet-bench --model SET_int8.onnx
+--checkpoint SET.pt --baseline torch``.
 
 Peak RSS is the kernel's high-water mark (``VmHWM``), restarted before each phase through
 ``/proc/self/clear_refs`` (:func:`omniunet_export.int8_search.reset_peak_rss`).
@@ -36,6 +43,8 @@ from pathlib import Path
 
 import numpy as np
 
+from omniunet_edge.contract import sha256_file
+
 ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -43,6 +52,25 @@ def interleaved_ms(paths: dict[str, Path], frame, runs: int) -> dict[str, float]
     from omniunet_export.int8_search import latency_ms
 
     return latency_ms(paths, frame, runs)
+
+
+def host_name() -> str:
+    """The host as the harness's records name it (:mod:`omniunet_bench.plot` matches on it)."""
+    from omniunet_bench.host import detect_host
+
+    h = detect_host()
+    return h.jetson_model or h.gpu_name or h.cpu_model
+
+
+def stamp(fp32: Path, lowered: Path, precision: str = "int8") -> None:
+    """Give a lowered graph the FP32 export's metadata with its precision, as
+    ``omniunet-export --precision`` does (the harness reads the precision from it)."""
+    from omniunet_export.exporter import stamp_lowered
+
+    from omniunet_edge.contract import ModelInfo
+    from omniunet_edge.engines import read_metadata
+
+    stamp_lowered(lowered, lowered, ModelInfo.from_metadata(read_metadata(fp32)), precision)
 
 
 def run_set(name: str, args, cfg, work: Path) -> dict[str, object]:
@@ -80,7 +108,20 @@ def run_set(name: str, args, cfg, work: Path) -> dict[str, object]:
     t_int8 = time.perf_counter() - t0
     rss_int8 = peak_rss_mb()
 
-    lat = interleaved_ms({"fp32": fp32, "int8": int8}, held[0], args.runs)
+    stamp(fp32, int8)
+    graphs = {"fp32": fp32, "int8": int8}
+    fp16_row = None
+    if args.fp16:  # FP16 beside it, as ``omniunet-export --precision fp16`` makes and gates it
+        fp16 = work / f"{name}_fp16.onnx"
+        precision.convert_fp16(fp32, fp16)
+        a16 = precision.label_agreement(fp32, fp16, held)
+        stamp(fp32, fp16, "fp16")
+        graphs["fp16"] = fp16
+        fp16_row = {"agreement": {"mean": a16.mean, "worst": a16.worst}, "target": precision.MIN_AGREEMENT["fp16"],
+                    "met": a16.mean >= precision.MIN_AGREEMENT["fp16"], "sha256": sha256_file(fp16)}
+    lat = interleaved_ms(graphs, held[0], args.runs)
+    if fp16_row is not None:
+        fp16_row["ms_per_frame"] = lat.pop("fp16")
     final, full = report.final, report.full
     row = {
         "set": name, "seed": args.seed, "architecture": "small" if args.small else "published",
@@ -88,6 +129,7 @@ def run_set(name: str, args, cfg, work: Path) -> dict[str, object]:
         "refusal": None if report.met else report.refusal(),
         "method": report.method, "methods": report.methods, "skipped": report.skipped,
         "agreement_full": {"mean": full.mean, "worst": full.worst} if full else None,
+        "agreement_weights_only": report.weights_only.mean if report.weights_only else None,
         "agreement": {"mean": final.mean, "worst": final.worst, "per_frame": list(final.per_frame)} if final else None,
         "ms_per_frame": lat, "runs": args.runs,
         "kept_fp32": report.to_dict()["kept"], "kept": report.describe(report.kept_nodes),
@@ -101,10 +143,12 @@ def run_set(name: str, args, cfg, work: Path) -> dict[str, object]:
         "peak_rss_mb": {"fp32_export": rss_fp32, "int8": rss_int8,
                         "calibration": report.calibration_peak_rss_mb},
         "ranking": report.ranking[:8],
+        "host": host_name(), "sha256": {"fp32": sha256_file(fp32), "int8": sha256_file(int8)},
+        "fp16": fp16_row,
     }
-    fp32.unlink(missing_ok=True)
-    int8.unlink(missing_ok=True)
-    ckpt.unlink(missing_ok=True)
+    if args.keep is None:
+        for path in (*graphs.values(), ckpt):
+            path.unlink(missing_ok=True)
     return row
 
 
@@ -114,8 +158,10 @@ def line(r: dict) -> str:
     ms = r["ms_per_frame"]
     return (f"{r['set']:8s} {r['method']:10s} agreement full {100 * f['mean']:.2f} % -> {100 * a['mean']:.2f} %"
             f" (worst {100 * a['worst']:.2f} %) {'MET' if r['met'] else 'REFUSED'};"
-            f" ms/frame fp32 {ms['fp32']:.1f} int8 {ms['int8']:.1f};"
-            f" kept FP32 {len(r['kept_fp32'])}/{r['n_groups']} groups, {r['kept_nodes']}/{r['n_nodes']} nodes [{kept}];"
+            + (f" 8-bit weights alone {100 * r['agreement_weights_only']:.2f} %;" if r.get("agreement_weights_only") else "")
+            + f" ms/frame fp32 {ms['fp32']:.1f} int8 {ms['int8']:.1f};"
+            + (f" fp16 {100 * r['fp16']['agreement']['mean']:.2f} % {r['fp16']['ms_per_frame']:.1f} ms;" if r.get("fp16") else "")
+            + f" kept FP32 {len(r['kept_fp32'])}/{r['n_groups']} groups, {r['kept_nodes']}/{r['n_nodes']} nodes [{kept}];"
             f" export {r['export_s']['total']:.0f} s (fp32 {r['export_s']['fp32_export_and_verify']:.0f} s,"
             f" int8 {r['export_s']['int8']:.0f} s); peak RSS int8 {r['peak_rss_mb']['int8']:.0f} MB"
             f" (calibration {max(r['peak_rss_mb']['calibration'].values(), default=float('nan')):.0f} MB)")
@@ -135,7 +181,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--calibration", choices=CALIBRATIONS, default="auto")
     p.add_argument("--search", action=argparse.BooleanOptionalAction, default=True)
     p.add_argument("--budget", type=float, help="seconds for the method choice and search (default: the export's)")
+    p.add_argument("--fp16", action=argparse.BooleanOptionalAction, default=True,
+                   help="also lower to FP16, gate it and time it beside (default on)")
     p.add_argument("--runs", type=int, default=5, help="interleaved latency runs per graph (default %(default)s)")
+    p.add_argument("--keep", type=Path, metavar="DIR", help="keep the checkpoints and graphs in DIR")
     p.add_argument("--json", type=Path, help="write the rows here (default: benchmarks/results/int8_weight_sets_HxW.json)")
     args = p.parse_args(argv)
     sets = [s for s in args.sets.split(",") if s]
@@ -161,10 +210,14 @@ def main(argv: list[str] | None = None) -> int:
     cfg = OmniUnetConfig(**SMALL_ARCHITECTURE) if args.small else OmniUnetConfig()
     rows = []
     with tempfile.TemporaryDirectory(prefix="int8_sets.") as tmp:
+        work = Path(tmp) if args.keep is None else args.keep
+        work.mkdir(parents=True, exist_ok=True)
         for name in sets:
-            rows.append(run_set(name, args, cfg, Path(tmp)))
+            rows.append(run_set(name, args, cfg, work))
             print(line(rows[-1]), flush=True)
-    out = args.json or ROOT / "benchmarks" / "results" / f"int8_weight_sets_{'small_' if args.small else ''}{args.height}x{args.width}.json"
+    stamp_s = time.strftime("%Y%m%dT%H%M%S", time.gmtime())
+    out = args.json or (ROOT / "benchmarks" / "results" / "int8"
+                        / f"{stamp_s}_weight_sets_{'small_' if args.small else ''}{args.height}x{args.width}.json")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(rows, indent=1, default=lambda o: None if isinstance(o, float) and np.isnan(o) else str(o)))
     print(f"wrote {out}")

@@ -1,4 +1,4 @@
-"""The per-user cache: cached untrained exports and TensorRT engines.
+"""The per-user cache: cached untrained exports, TensorRT engines and OpenVINO's compiled models.
 
 The one owner of the cache paths. ``$OMNIUNET_CACHE`` moves the whole cache; otherwise it
 is ``$XDG_CACHE_HOME/omniunet-edge`` or ``~/.cache/omniunet-edge``. Each untrained export is
@@ -37,6 +37,11 @@ def models_dir() -> Path:
 def tensorrt_dir() -> Path:
     """Where TensorRT engine and timing caches live."""
     return default_cache_dir() / "tensorrt"
+
+
+def openvino_dir() -> Path:
+    """Where ONNX Runtime's OpenVINO provider caches its compiled models (OpenVINO keys them)."""
+    return default_cache_dir() / "openvino"
 
 
 def untrained_model_path(height: int = DEFAULT_HEIGHT, width: int = DEFAULT_WIDTH) -> Path:

@@ -2,7 +2,13 @@
 
 Pure code except :func:`tensorrt_version` and :func:`available_providers`, the two seams to
 the hardware: everything else is unit-tested on a CPU-only build. Option names are those of
-ONNX Runtime's TensorRT and CUDA execution providers.
+ONNX Runtime's TensorRT, CUDA and OpenVINO execution providers.
+
+OpenVINO (``device="openvino"``, x86 hosts) comes with the ``onnxruntime-openvino`` wheel,
+installed in place of ``onnxruntime``. Its CPU device runs at FP32 here
+(``precision=FP32``; the provider accepts only FP32 or ACCURACY on CPU), so its maps are
+ONNX Runtime's: the bf16 that OpenVINO's own default picks on AMX/AVX-512-BF16 CPUs is not
+reachable through it, and is measured only as a benchmark peer, agreement printed.
 """
 
 from __future__ import annotations
@@ -13,17 +19,24 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from .cache import tensorrt_dir
+from .cache import openvino_dir, tensorrt_dir
 from .contract import PRECISIONS
 from .errors import ProviderError
 
 TENSORRT = "TensorrtExecutionProvider"
 CUDA = "CUDAExecutionProvider"
+OPENVINO = "OpenVINOExecutionProvider"
 CPU = "CPUExecutionProvider"
-DEVICES = {"tensorrt": TENSORRT, "cuda": CUDA, "cpu": CPU}
+DEVICES = {"tensorrt": TENSORRT, "cuda": CUDA, "openvino": OPENVINO, "cpu": CPU}
 #: What a ``device=`` argument (and every CLI's ``--device``) accepts.
 DEVICE_CHOICES = ("auto", *DEVICES)
-AUTO_ORDER = (TENSORRT, CUDA, CPU)
+AUTO_ORDER = (TENSORRT, CUDA, OPENVINO, CPU)
+#: Where a device's provider comes from, for the refusal where it is missing.
+_PROVIDER_SOURCE = {
+    OPENVINO: "install onnxruntime-openvino in place of onnxruntime (x86 Linux or Windows)",
+    TENSORRT: "install the onnxruntime-gpu build with TensorRT (JetPack's wheel on a Jetson)",
+    CUDA: "install the onnxruntime-gpu build (JetPack's wheel on a Jetson)",
+}
 
 
 def available_providers() -> list[str]:
@@ -72,11 +85,11 @@ def physical_cores() -> int:
 
 
 def resolve_providers(device: str, available: Sequence[str]) -> list[str]:
-    """The provider list for ``device`` ("auto", "tensorrt", "cuda", "cpu").
+    """The provider list for ``device`` ("auto", "tensorrt", "cuda", "openvino", "cpu").
 
-    Auto takes TensorRT, then CUDA, then CPU among ``available``. An explicit device that is
-    not available raises; it never falls back silently. GPU providers are followed by the
-    ones below them, so nodes a provider cannot take still run.
+    Auto takes TensorRT, then CUDA, then OpenVINO, then CPU among ``available``. An explicit
+    device that is not available raises; it never falls back silently. Providers are
+    followed by the ones below them, so nodes a provider cannot take still run.
 
     Raises:
         ProviderError: unknown device, or the requested provider is missing.
@@ -91,6 +104,7 @@ def resolve_providers(device: str, available: Sequence[str]) -> list[str]:
         raise ProviderError(
             f"device {device!r} needs {wanted}, which this onnxruntime build does not have;"
             f" available: {', '.join(available) or 'none'}"
+            + (f" ({_PROVIDER_SOURCE[wanted]})" if wanted in _PROVIDER_SOURCE else "")
         )
     below = AUTO_ORDER[AUTO_ORDER.index(wanted):]
     return [p for p in below if p in available or p == CPU]
@@ -182,6 +196,30 @@ def cuda_options(cfg: CUDAConfig) -> dict[str, str]:
         if cfg.memory_limit_bytes <= 0:
             raise ProviderError(f"memory limit must be positive, got {cfg.memory_limit_bytes}")
         opts["gpu_mem_limit"] = str(cfg.memory_limit_bytes)
+    return opts
+
+
+@dataclass(frozen=True)
+class OpenVINOConfig:
+    #: OpenVINO device ("CPU"; "GPU" for an Intel GPU).
+    device_type: str = "CPU"
+    #: Cache compiled models (OpenVINO keys them by model and settings): a later session
+    #: loads in a fraction of the compile time.
+    model_cache: bool = True
+    cache_dir: Path | None = None
+
+
+def openvino_options(cfg: OpenVINOConfig, threads: int) -> dict[str, str]:
+    """ONNX Runtime OpenVINO provider options: FP32 inference (the maps ONNX Runtime's CPU
+    provider gives), ``threads`` inference threads. Option names: ONNX Runtime's OpenVINO
+    execution provider (``device_type``, ``precision``, ``num_of_threads``, ``cache_dir``)."""
+    if cfg.device_type not in ("CPU", "GPU"):
+        raise ProviderError(f"OpenVINO device_type must be CPU or GPU, got {cfg.device_type!r}")
+    if not isinstance(threads, int) or threads < 1:
+        raise ProviderError(f"OpenVINO threads must be a positive integer, got {threads!r}")
+    opts = {"device_type": cfg.device_type, "precision": "FP32", "num_of_threads": str(threads)}
+    if cfg.model_cache:
+        opts["cache_dir"] = str(cfg.cache_dir or openvino_dir())
     return opts
 
 

@@ -62,7 +62,7 @@ from .checks import (
 from .errors import InputError, ModelError
 from .flags import LATE, THERMAL_UNREGISTRABLE
 from .normalise import Normalised, normalise
-from .providers import CUDAConfig, TensorRTConfig
+from .providers import CUDAConfig, OpenVINOConfig, TensorRTConfig
 from .registration import REALSENSE_DEPTH_SCALE, Registrar, Sampling, depth_to_metres
 from .result import Segmentation
 from .session import ModelSession
@@ -79,8 +79,10 @@ class Segmenter:
 
     Args:
         model_path: an ``.onnx`` written by ``omniunet-export``.
-        device: ``"auto"`` (TensorRT, then CUDA, then CPU), ``"tensorrt"``, ``"cuda"`` or
-            ``"cpu"``. An explicit device that this onnxruntime lacks raises.
+        device: ``"auto"`` (TensorRT, then CUDA, then OpenVINO, then CPU), ``"tensorrt"``,
+            ``"cuda"``, ``"openvino"`` (FP32, with the ``onnxruntime-openvino`` wheel) or
+            ``"cpu"``. An explicit device that this onnxruntime lacks, or cannot create for
+            this model, raises.
         calibration: the camera rig, for :meth:`segment`: a :class:`Calibration`, or the
             path (str or Path) of a calibration JSON, read with :meth:`Calibration.load`.
             Default: the MaRTA rig when the model's input size is its cropped size, else
@@ -90,7 +92,8 @@ class Segmenter:
             finite number > 0.
         bgr: colour frames arrive as OpenCV B, G, R (True or False).
         threads: CPU intra-op threads, an integer 1..1024; default the physical cores.
-        tensorrt, cuda: provider settings (``TensorRTConfig``, ``CUDAConfig``).
+        tensorrt, cuda, openvino: provider settings (``TensorRTConfig``, ``CUDAConfig``,
+            ``OpenVINOConfig``).
         stats_window: frames kept for :meth:`stats`, an integer >= 1.
         deadline_ms: default per-frame deadline; a result that takes longer is still
             returned, marked ``late`` and counted in :meth:`stats`. None: no deadline.
@@ -105,7 +108,7 @@ class Segmenter:
         InputError: a setting of the wrong type or value (``depth_scale="0.001"``,
             ``threads=0``, ``bgr="yes"``, ``sampling=3``, ``device=None``, ...).
         CalibrationError: ``calibration`` is a path whose file cannot be read or is invalid.
-        ProviderError: the requested device is unknown or not available.
+        ProviderError: the requested device is unknown or not available, or cannot be created.
     """
 
     def __init__(
@@ -120,6 +123,7 @@ class Segmenter:
         threads: int | None = None,
         tensorrt: TensorRTConfig | None = None,
         cuda: CUDAConfig | None = None,
+        openvino: OpenVINOConfig | None = None,
         stats_window: int = 1000,
         deadline_ms: float | None = None,
     ) -> None:
@@ -135,7 +139,8 @@ class Segmenter:
         elif calibration is not None and not isinstance(calibration, Calibration):
             raise InputError(f"calibration must be a Calibration, the path of a calibration JSON or None,"
                              f" got {type(calibration).__name__}")
-        self.session = ModelSession(model_path, device, threads=threads, tensorrt=tensorrt, cuda=cuda)
+        self.session = ModelSession(model_path, device, threads=threads, tensorrt=tensorrt, cuda=cuda,
+                                    openvino=openvino)
         self.model_path = self.session.path
         self.info = self.session.info
         self.size = self.session.size

@@ -30,14 +30,17 @@ from . import contract
 from .checks import MAX_THREADS, check_count, check_instance, output_fault
 from .contract import ModelInfo, sha256_file
 from .engines import BuildRecord, PrebuiltEngine, build_watch, choose_model_file, ep_context_options, read_metadata
-from .errors import InputError, ModelError, OmniUnetError, one_line
+from .errors import InputError, ModelError, OmniUnetError, ProviderError, one_line
 from .providers import (
     CUDA,
+    OPENVINO,
     TENSORRT,
     CUDAConfig,
+    OpenVINOConfig,
     TensorRTConfig,
     available_providers,
     cuda_options,
+    openvino_options,
     physical_cores,
     resolve_providers,
     tensorrt_engine_folder,
@@ -57,30 +60,34 @@ class ModelSession:
 
     Args:
         model_path: an ``.onnx`` written by ``omniunet-export``.
-        device: ``"auto"`` (TensorRT, then CUDA, then CPU), ``"tensorrt"``, ``"cuda"`` or
-            ``"cpu"``. An explicit device that this onnxruntime lacks raises.
-        threads: CPU intra-op threads; default the physical cores.
-        tensorrt, cuda: provider settings.
+        device: ``"auto"`` (TensorRT, then CUDA, then OpenVINO, then CPU), ``"tensorrt"``,
+            ``"cuda"``, ``"openvino"`` or ``"cpu"``. An explicit device that this onnxruntime
+            lacks, or whose provider ONNX Runtime cannot create for this model, raises.
+        threads: CPU intra-op threads (OpenVINO's inference threads); default the physical cores.
+        tensorrt, cuda, openvino: provider settings.
 
     Raises:
         ModelError: ``model_path`` is not a path, or the file is missing, corrupt, or not an
             OmniUnet export of a known contract version.
         InputError: a setting of the wrong type or value (``device`` not a string,
             ``threads`` not an integer 1..MAX_THREADS, a provider config of the wrong class).
-        ProviderError: the requested device is unknown or not available.
+        ProviderError: the requested device is unknown or not available, or ONNX Runtime
+            could not create its provider (it would have run the model on the next one).
     """
 
     def __init__(self, model_path: str | Path, device: str = "auto", *, threads: int | None = None,
-                 tensorrt: TensorRTConfig | None = None, cuda: CUDAConfig | None = None) -> None:
+                 tensorrt: TensorRTConfig | None = None, cuda: CUDAConfig | None = None,
+                 openvino: OpenVINOConfig | None = None) -> None:
         import onnxruntime as ort
 
         if not isinstance(model_path, (str, os.PathLike)):
             raise ModelError(f"model_path must be the path of an .onnx file, got {type(model_path).__name__}")
         if not isinstance(device, str):
-            raise InputError(f"device must be a string ('auto', 'tensorrt', 'cuda' or 'cpu'), got {device!r}")
+            raise InputError(f"device must be a string ('auto', 'tensorrt', 'cuda', 'openvino' or 'cpu'), got {device!r}")
         threads = check_count("threads", threads, maximum=MAX_THREADS, optional=True)
         check_instance("tensorrt", tensorrt, TensorRTConfig)
         check_instance("cuda", cuda, CUDAConfig)
+        check_instance("openvino", openvino, OpenVINOConfig)
         try:
             path = Path(model_path)
             exists, is_file = path.exists(), path.is_file()
@@ -93,12 +100,13 @@ class ModelSession:
         self.path = path
         self.providers_requested = resolve_providers(device, available_providers())
         so = ort.SessionOptions()
-        so.intra_op_num_threads = threads or physical_cores()
+        threads = threads or physical_cores()
+        so.intra_op_num_threads = threads
         so.log_severity_level = 3
         so.add_session_config_entry("session.record_ep_graph_assignment_info", "1")
         self.tensorrt_plan = (tensorrt_plan(path, tensorrt or TensorRTConfig())
                               if TENSORRT in self.providers_requested else None)
-        provider_args = self._provider_args(cuda or CUDAConfig())
+        provider_args = self._provider_args(cuda or CUDAConfig(), openvino or OpenVINOConfig(), threads)
         load = self.tensorrt_plan.load_path if self.tensorrt_plan else path
         t0 = time.perf_counter()
         with self._watch_engine_build():
@@ -107,6 +115,7 @@ class ModelSession:
             except Exception as exc:  # onnxruntime raises its own unrelated exception types
                 raise ModelError(one_line(f"cannot load model {load}: {type(exc).__name__}: {exc}"
                                           + _checkpoint_hint(path))) from None
+        self._check_provider_created(device)
         log.info("session for %s ready in %.1f s", path.name, time.perf_counter() - t0)
         meta = self._session.get_modelmeta().custom_metadata_map
         if self.tensorrt_plan is not None:
@@ -116,16 +125,31 @@ class ModelSession:
         self._check_signature()
         self._use_binding = self._session.get_providers()[0] in (TENSORRT, CUDA)
 
-    def _provider_args(self, cuda: CUDAConfig) -> list[tuple[str, dict[str, str]]]:
+    def _provider_args(self, cuda: CUDAConfig, openvino: OpenVINOConfig,
+                       threads: int) -> list[tuple[str, dict[str, str]]]:
         args = []
         for p in self.providers_requested:
             if p == TENSORRT:
                 args.append((p, dict(self.tensorrt_plan.options)))
             elif p == CUDA:
                 args.append((p, cuda_options(cuda)))
+            elif p == OPENVINO:
+                args.append((p, openvino_options(openvino, threads)))
             else:
                 args.append((p, {}))
         return args
+
+    def _check_provider_created(self, device: str) -> None:
+        """ONNX Runtime drops a provider it cannot create (a failed CUDA or TensorRT load, an
+        OpenVINO option it refuses) with a warning, and runs on the next one. An explicit
+        device refuses that; ``auto`` says it."""
+        wanted, got = self.providers_requested[0], self._session.get_providers()[0]
+        if wanted == got:
+            return
+        if device != "auto":
+            raise ProviderError(f"device {device!r}: ONNX Runtime could not create {wanted} for {self.path.name}"
+                                f" and would run it on {got}; refused")
+        log.warning("ONNX Runtime could not create %s for %s; running on %s", wanted, self.path.name, got)
 
     def _watch_engine_build(self):
         """Around the session's creation: where TensorRT will build an engine (no prebuilt

@@ -22,9 +22,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--device", required=True, choices=(*PROFILE_NAMES, "auto"), help="device profile")
     p.add_argument("--mode", help="power mode of the profile (orin: 15W or 25W)")
-    src = p.add_mutually_exclusive_group()
-    src.add_argument("--model", type=Path, help="exported .onnx")
-    src.add_argument("--checkpoint", type=Path, help="checkpoint to export (and to load for the baseline)")
+    p.add_argument("--model", type=Path, help="exported .onnx")
+    p.add_argument("--checkpoint", type=Path, help="checkpoint to export (and to load for the baseline); with"
+                   " --model, the one that model was exported from, loaded for the baseline only")
     p.add_argument("--extra-modality", choices=("depth", "thermal"), help="for a max_channels=4 checkpoint")
     p.add_argument("--height", type=int, default=DEFAULT_HEIGHT)
     p.add_argument("--width", type=int, default=DEFAULT_WIDTH)
@@ -52,6 +52,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def resolve_model(args: argparse.Namespace) -> Path:
     if args.model:
+        if args.checkpoint is not None:
+            _check_exported_from(args.model, args.checkpoint)
         return args.model
     from omniunet_edge.cache import ensure_untrained_model
 
@@ -65,6 +67,19 @@ def resolve_model(args: argparse.Namespace) -> Path:
     if not out.is_file():
         export_onnx(args.checkpoint, out, height=args.height, width=args.width, extra_modality=args.extra_modality)
     return out
+
+
+def _check_exported_from(model: Path, checkpoint: Path) -> None:
+    """Refuse a ``--checkpoint`` that ``--model`` was not exported from (its metadata records
+    the checkpoint's SHA-256): the baseline would time another network."""
+    from omniunet_edge.contract import ModelInfo, sha256_file
+    from omniunet_edge.engines import read_metadata
+
+    recorded = ModelInfo.from_metadata(read_metadata(model)).checkpoint_sha256
+    actual = sha256_file(checkpoint)
+    if recorded != actual:
+        raise BenchError(f"{model} was exported from {'no checkpoint' if recorded is None else 'checkpoint ' + recorded[:12]},"
+                         f" not from {checkpoint} ({actual[:12]}); the baseline would run another network")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -120,9 +135,12 @@ def _save(args: argparse.Namespace, record, write) -> None:
     if args.record:
         from .table import update_readme
 
+        from .plot import update_plot
+
         path = write(record)
         update_readme()
-        print(f"recorded {path}; benchmarks/README.md tables regenerated")
+        plot = update_plot()
+        print(f"recorded {path}; benchmarks/README.md tables{' and ' + plot.name if plot else ''} regenerated")
 
 
 def _rate(args: argparse.Namespace, argv: list[str], host, profile) -> int:

@@ -4,6 +4,9 @@
 worker process of its own, interleaved with ours and the baseline, on the same input ours
 runs on, and reports its time and its label agreement with ours (the ONNX Runtime FP32
 graph): a peer that is faster by computing in bf16 is shown with the labels it changes.
+``--peer ort-openvino`` is the runtime's own ``device="openvino"``: a
+:class:`~omniunet_edge.session.ModelSession` on ONNX Runtime's OpenVINO provider (FP32), which
+needs the ``onnxruntime-openvino`` wheel in place of ``onnxruntime``.
 
 OpenVINO is an optional dependency (``pip install 'omniunet-edge[peers]'``); where it is
 absent the peer is skipped with one line and the run goes on.
@@ -21,6 +24,7 @@ from dataclasses import dataclass
 PEERS = {
     "openvino": ("OpenVINO CPU, default precision hint", {}),
     "openvino-f32": ("OpenVINO CPU, INFERENCE_PRECISION_HINT=f32", {"INFERENCE_PRECISION_HINT": "f32"}),
+    "ort-openvino": ("ONNX Runtime, OpenVINO provider (device='openvino')", None),
 }
 
 
@@ -35,6 +39,13 @@ def peer_status(name: str) -> PeerStatus:
     """Whether ``name`` can run here; the reason when it cannot."""
     if name not in PEERS:
         return PeerStatus(name, False, f"unknown peer {name!r}; peers: {', '.join(PEERS)}")
+    if PEERS[name][1] is None:
+        from omniunet_edge.providers import OPENVINO, available_providers
+
+        if OPENVINO not in available_providers():
+            return PeerStatus(name, False, f"this onnxruntime has no {OPENVINO} (install onnxruntime-openvino in"
+                                           " place of onnxruntime)")
+        return PeerStatus(name, True)
     if importlib.util.find_spec("openvino") is None:
         return PeerStatus(name, False, "OpenVINO is not installed (pip install 'omniunet-edge[peers]')")
     return PeerStatus(name, True)
@@ -47,6 +58,8 @@ def _type_name(t) -> str:
 
 def peer_worker(conn, model_path: str, name: str, image, modalities, threads: int) -> None:
     """One peer in its own process: compile the model, then run it on ``image``."""
+    if PEERS[name][1] is None:
+        return _runtime_peer(conn, model_path, image, modalities, threads)
     try:
         import openvino as ov
 
@@ -75,3 +88,28 @@ def peer_worker(conn, model_path: str, name: str, image, modalities, threads: in
         return request.infer(feeds)[labels_out]
 
     _serve(conn, {"run": run, "labels": labels, "info": lambda: {"peak_rss_mb": _peak_rss_mb()}})
+
+
+def _runtime_peer(conn, model_path: str, image, modalities, threads: int) -> None:
+    """``ort-openvino``: the runtime's session on ONNX Runtime's OpenVINO provider."""
+    try:
+        import onnxruntime as ort
+
+        from omniunet_edge.session import ModelSession
+
+        t0 = time.perf_counter()
+        session = ModelSession(model_path, "openvino", threads=threads)
+        conn.send(("ok", {"compile_s": time.perf_counter() - t0, "version": f"via onnxruntime {ort.__version__}",
+                          "precision": "f32"}))
+    except Exception:
+        conn.send(("error", traceback.format_exc()))
+        return
+    from .workers import _peak_rss_mb, _serve
+
+    def run() -> float:
+        t = time.perf_counter()
+        session.run(image, modalities)
+        return (time.perf_counter() - t) * 1e3
+
+    _serve(conn, {"run": run, "labels": lambda: session.run(image, modalities)[0],
+                  "info": lambda: {"peak_rss_mb": _peak_rss_mb()}})

@@ -321,8 +321,6 @@ def _lower(path: Path, info: ModelInfo, precision: str, height: int, width: int,
            int8_frames: str | Path | None, int8_symmetric: bool, min_agreement: float | None,
            int8_calibration: str = "auto", int8_search: bool = True, int8_budget_s: float | None = None) -> None:
     """Replace the verified FP32 file at ``path`` by its ``precision`` graph, metadata kept."""
-    from dataclasses import replace
-
     from .precision import lower_precision
 
     low = path.with_name(path.name + f".{precision}")
@@ -331,12 +329,20 @@ def _lower(path: Path, info: ModelInfo, precision: str, height: int, width: int,
                         int8_frames=Path(int8_frames) if int8_frames else None, int8_symmetric=int8_symmetric,
                         min_agreement=min_agreement, int8_calibration=int8_calibration, int8_search=int8_search,
                         int8_budget_s=int8_budget_s)
-        proto = onnx.load(str(low))
-        del proto.metadata_props[:]
-        onnx.helper.set_model_props(proto, replace(info, precision=precision).to_metadata())
-        onnx.save(proto, str(path), save_as_external_data=False)
+        stamp_lowered(low, path, info, precision)
     finally:
         low.unlink(missing_ok=True)
+
+
+def stamp_lowered(lowered: Path, out: Path, info: ModelInfo, precision: str) -> None:
+    """Write the lowered graph at ``lowered`` to ``out`` with the FP32 export's metadata
+    ``info``, its precision set to ``precision`` (the lowering tools copy or drop it)."""
+    from dataclasses import replace
+
+    proto = onnx.load(str(lowered))
+    del proto.metadata_props[:]
+    onnx.helper.set_model_props(proto, replace(info, precision=precision).to_metadata())
+    onnx.save(proto, str(out), save_as_external_data=False)
 
 
 def _export_proto(model: OmniUnet, height: int, width: int, opset: int) -> onnx.ModelProto:

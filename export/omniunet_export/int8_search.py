@@ -185,6 +185,9 @@ class Int8Report:
     #: Methods not tried, and why.
     skipped: dict[str, str] = field(default_factory=dict)
     full: Trial | None = None
+    #: The fully quantised graph with float activations (8-bit weights alone), measured when
+    #: the full graph misses the target: how much of the agreement the weights spend.
+    weights_only: Trial | None = None
     final: Trial | None = None
     trials: list[Trial] = field(default_factory=list)
     #: Group -> its quantisable nodes, in graph order.
@@ -267,6 +270,11 @@ class Int8Report:
                 n_groups = len(self.kept_by_group(best.fp32))
                 tail += (f" reached at best {100 * best.mean:.2f} %{' (simulated)' if best.simulated else ''}"
                          f" keeping {n_groups} groups ({len(best.fp32)} nodes) in FP32")
+        if self.weights_only is not None:
+            w = self.weights_only
+            tail += (f"; 8-bit weights alone (activations in FP32) agree on {100 * w.mean:.2f} %"
+                     + (", so the weights of this checkpoint need more than 8 bits in most layers"
+                        if w.mean < self.target else ""))
         return f"{head}{tail}; at least {100 * self.target:.2f} % is required"
 
     def summary(self) -> str:
@@ -293,7 +301,8 @@ class Int8Report:
 
         return {
             "target": self.target, "method": self.method, "methods": self.methods, "skipped": self.skipped,
-            "met": self.met, "full": trial(self.full), "final": trial(self.final),
+            "met": self.met, "full": trial(self.full), "weights_only": trial(self.weights_only),
+            "final": trial(self.final),
             "kept": {g: [self.part_name(g, n) for n in ns] for g, ns in self.kept.items()},
             "kept_nodes": list(self.kept_nodes), "n_groups": len(self.groups),
             "n_nodes": sum(len(v) for v in self.groups.values()),
@@ -712,6 +721,37 @@ def rank_groups(fp32_path: Path, qdq_path: Path, frames: Sequence[Frame], groups
 FLAGS_INPUT = "int8_search_flags"
 
 
+def weights_only_graph(qdq_path: Path) -> onnx.ModelProto:
+    """The QDQ graph with its weights' DequantizeLinear nodes kept and every activation's
+    QuantizeLinear/DequantizeLinear pair bypassed: 8-bit weights, float activations. No INT8
+    kernel runs this way; its label agreement says how much of the target the weights
+    alone already spend (:attr:`Int8Report.weights_only`)."""
+    model = onnx.load(str(qdq_path))
+    g = model.graph
+    inits = {i.name for i in g.initializer}
+    producer = {o: n for n in g.node for o in n.output}
+    bypass: dict[str, str] = {}
+    drop: set[int] = set()
+    for n in g.node:
+        if n.op_type != "DequantizeLinear" or n.input[0] in inits:
+            continue
+        q = producer.get(n.input[0])
+        if q is None or q.op_type != "QuantizeLinear":
+            continue
+        bypass[n.output[0]] = q.input[0]
+        drop.update((id(n), id(q)))
+    outputs = {o.name for o in g.output}
+    if outputs & set(bypass):
+        raise ExportError("int8: a graph output is an activation's DequantizeLinear; cannot bypass it")
+    kept = [n for n in g.node if id(n) not in drop]
+    for n in kept:
+        for k, name in enumerate(n.input):
+            n.input[k] = bypass.get(name, name)
+    del g.node[:]
+    g.node.extend(kept)
+    return model
+
+
 def switchable_graph(fp32_path: Path, qdq_path: Path, nodes: Sequence[str]) -> onnx.ModelProto:
     """The fully quantised QDQ graph with every quantised input of every node behind a switch:
     ``If(flags[node] > 0.5)`` runs its QuantizeLinear/DequantizeLinear (a weight's
@@ -948,6 +988,13 @@ def search_int8(fp32_path: Path, out_path: Path, calibration: Sequence[Frame], h
         report.method, report.full, report.final = best.method, best, best
         final_path = graphs[best.method]
         report.timings_s["methods"] = clock() - t_start
+
+        if best.mean < target:  # what the weights alone cost: one more graph, float activations
+            wo = work / "weights_only.onnx"
+            onnx.save(weights_only_graph(final_path), str(wo))
+            report.weights_only = Trial(best.method, (), held.per_frame(wo))
+            wo.unlink(missing_ok=True)
+            log.info("int8: 8-bit weights alone (activations in FP32): agreement mean %.4f", report.weights_only.mean)
 
         # 3. Search, from the best method with cached ranges (SmoothQuant changes the graph).
         base = max((t for t in full.values() if t.method in caches), key=lambda t: t.mean, default=None)

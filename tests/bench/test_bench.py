@@ -243,3 +243,24 @@ def test_worker_failure_is_one_line(tmp_path):
     with pytest.raises(WorkerError, match=r"^ours worker failed to start: .*ModelError: cannot load model") as e:
         start_ours(tmp_path / "junk.onnx", "cpu", False)
     assert "\n" not in str(e.value)
+
+
+def test_model_with_the_checkpoint_it_came_from(small_state_dict, tmp_path, capsys):
+    """`--model M --checkpoint C`: the baseline loads C, which must be the checkpoint M was
+    exported from (its SHA-256 in M's metadata); another one is refused before any run."""
+    import torch
+    from omniunet_export.exporter import export_onnx
+
+    ckpt = tmp_path / "model.pt"
+    torch.save({"state_dict": {f"module.{k}": v for k, v in small_state_dict.items()}}, ckpt)
+    model = export_onnx(ckpt, tmp_path / "model.onnx", height=72, width=104, verify=False)
+    rc = cli.main(["--device", "cpu", "--model", str(model), "--checkpoint", str(ckpt), "--baseline", "torch",
+                   "--iterations", "1", "--warmup", "0", "--settle", "0"])
+    assert rc == 0 and "baseline" in capsys.readouterr().out
+    other = tmp_path / "other.pt"
+    torch.save({k: v + 1 if v.is_floating_point() else v for k, v in small_state_dict.items()}, other)
+    rc = cli.main(["--device", "cpu", "--model", str(model), "--checkpoint", str(other), "--baseline", "torch"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 1 and err[-1].startswith(f"omniunet-bench: {model} was exported from checkpoint ")
+    assert err[-1].endswith(f"not from {other} ({__import__('hashlib').sha256(other.read_bytes()).hexdigest()[:12]});"
+                            " the baseline would run another network")

@@ -56,3 +56,19 @@ def test_openvino_beside_ours(small_onnx):
     assert 0.0 < default.label_agreement <= 1.0 and default.ours_over_peer_median_pair > 0
     text = bench.format_table(rec)
     assert "peer: openvino-f32 (here)" in text and "label agreement with ours" in text
+
+
+def test_runtime_openvino_peer_skips_without_the_provider(small_onnx, monkeypatch, capsys, tmp_path):
+    """``--peer ort-openvino`` is the runtime's device="openvino"; with the plain onnxruntime
+    wheel it is skipped with one line naming the wheel to install."""
+    from omniunet_edge import providers
+
+    if providers.OPENVINO in providers.available_providers():
+        pytest.skip("this onnxruntime has the OpenVINO provider")
+    out = tmp_path / "r.json"
+    rc = cli.main(["--device", "cpu", "--model", str(small_onnx), "--peer", "ort-openvino", "--iterations", "1",
+                   "--warmup", "0", "--settle", "0", "--json", str(out)])
+    assert rc == 0
+    assert ("omniunet-bench: peer ort-openvino skipped: this onnxruntime has no OpenVINOExecutionProvider (install"
+            " onnxruntime-openvino in place of onnxruntime)") in capsys.readouterr().err.splitlines()
+    assert BenchRecord.from_json(out.read_text()).peers[0].stats is None

@@ -108,12 +108,35 @@ def test_refusal_names_the_search_and_its_best(outlier_onnx, tmp_path):
     best = float(msg.split("reached at best ")[1].split(" %")[0])
     full = float(msg.split("agrees with FP32 on ")[1].split(" %")[0])
     assert full < best < 99.999
-    with pytest.raises(ExportError, match="the mixed-precision search was off; at least 99.00 % is required"):
+    with pytest.raises(ExportError, match=r"the mixed-precision search was off; 8-bit weights alone \(activations in"
+                                          r" FP32\) agree on \d+\.\d\d %(, so the weights .*)?; at least 99.00 % is required"):
         precision.lower_precision(outlier_onnx, tmp_path / "q.onnx", "int8", height=H, width=W,
                                   int8_calibration="minmax", int8_search=False)
     with pytest.raises(ExportError, match="time budget spent"):
         precision.lower_precision(outlier_onnx, tmp_path / "q.onnx", "int8", height=H, width=W,
                                   int8_calibration="minmax", int8_budget_s=0)
+
+
+def test_weights_alone_are_measured_when_the_target_is_missed(auto, outlier_onnx, frames, tmp_path):
+    """The weights-only graph keeps every weight's DequantizeLinear and no activation's
+    Q/DQ pair; its agreement is in the report and the refusal, and is what that graph gives."""
+    from omniunet_export.int8_search import weights_only_graph
+    from omniunet_export.precision import label_agreement
+
+    report, out = auto
+    wo = weights_only_graph(out)
+    g, full = wo.graph, onnx.load(str(out)).graph
+    inits = {i.name for i in g.initializer}
+    assert not [n for n in g.node if n.op_type == "QuantizeLinear"]
+    weight_dq = [n for n in full.node if n.op_type == "DequantizeLinear" and n.input[0] in inits]
+    assert len([n for n in g.node if n.op_type == "DequantizeLinear"]) == len(weight_dq) > 0
+    path = tmp_path / "wo.onnx"
+    onnx.save(wo, str(path))
+    measured = label_agreement(outlier_onnx, path, frames[1])
+    assert abs(report.weights_only.mean - measured.mean) < 1e-9
+    assert report.full.mean < report.weights_only.mean < 1.0  # weights cost labels; activations cost more
+    assert f"8-bit weights alone (activations in FP32) agree on {100 * measured.mean:.2f} %" in report.refusal()
+    assert report.to_dict()["weights_only"]["mean"] == report.weights_only.mean
 
 
 def test_an_explicit_method_is_honoured(outlier_onnx, tmp_path):

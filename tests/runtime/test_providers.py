@@ -92,3 +92,70 @@ def test_cuda_options():
 
 def test_physical_cores():
     assert 1 <= physical_cores() <= (os.cpu_count() or 1)
+
+
+def test_openvino_is_a_device_below_the_gpus():
+    from omniunet_edge.providers import DEVICE_CHOICES, OPENVINO
+
+    assert "openvino" in DEVICE_CHOICES
+    assert resolve_providers("auto", [OPENVINO, CPU]) == [OPENVINO, CPU]
+    assert resolve_providers("auto", [CUDA, OPENVINO, CPU]) == [CUDA, OPENVINO, CPU]
+    assert resolve_providers("openvino", [OPENVINO, CPU]) == [OPENVINO, CPU]
+    assert resolve_providers("cpu", [OPENVINO, CPU]) == [CPU]
+    with pytest.raises(ProviderError) as err:
+        resolve_providers("openvino", [CPU])
+    assert str(err.value) == ("device 'openvino' needs OpenVINOExecutionProvider, which this onnxruntime build does"
+                              " not have; available: CPUExecutionProvider (install onnxruntime-openvino in place of"
+                              " onnxruntime (x86 Linux or Windows))")
+
+
+def test_openvino_options_are_fp32(tmp_path):
+    from omniunet_edge.providers import OpenVINOConfig, openvino_options
+
+    assert openvino_options(OpenVINOConfig(cache_dir=tmp_path), 2) == {
+        "device_type": "CPU", "precision": "FP32", "num_of_threads": "2", "cache_dir": str(tmp_path)}
+    assert "cache_dir" not in openvino_options(OpenVINOConfig(model_cache=False), 4)
+    with pytest.raises(ProviderError, match="device_type must be CPU or GPU, got 'NPU'"):
+        openvino_options(OpenVINOConfig(device_type="NPU"), 2)
+    with pytest.raises(ProviderError, match="threads must be a positive integer"):
+        openvino_options(OpenVINOConfig(), 0)
+
+
+def test_a_provider_onnxruntime_drops_is_refused(small_onnx, monkeypatch, caplog):
+    """ONNX Runtime runs a model on the next provider when it cannot create the one asked
+    for, with only a warning. Here the CPU-only build is told CUDA exists: the real session
+    drops it, and an explicit device refuses; auto says it and runs on the CPU."""
+    from omniunet_edge import session as session_mod
+    from omniunet_edge.session import ModelSession
+
+    monkeypatch.setattr(session_mod, "available_providers", lambda: [CUDA, CPU])
+    with pytest.raises(ProviderError) as err:
+        ModelSession(small_onnx, "cuda")
+    assert str(err.value) == (f"device 'cuda': ONNX Runtime could not create CUDAExecutionProvider for"
+                              f" {small_onnx.name} and would run it on CPUExecutionProvider; refused")
+    s = ModelSession(small_onnx, "auto")
+    assert s.providers == [CPU]
+    assert "could not create CUDAExecutionProvider" in caplog.text
+
+
+@pytest.mark.skipif("OpenVINOExecutionProvider" not in __import__("onnxruntime").get_available_providers(),
+                    reason="this onnxruntime has no OpenVINO provider (the onnxruntime-openvino wheel has)")
+def test_openvino_device_gives_the_cpu_providers_maps(small_onnx, tmp_path):
+    """Where the onnxruntime-openvino wheel is installed: device="openvino" runs every node on
+    OpenVINO at FP32, and its labels are the CPU provider's."""
+    import numpy as np
+
+    from omniunet_edge.providers import OPENVINO, OpenVINOConfig
+    from omniunet_edge.sample import synthetic_scene
+    from omniunet_edge.segmenter import Segmenter
+    from omniunet_edge.sample import rig_for_model
+
+    rig = rig_for_model(small_onnx)
+    cpu = Segmenter(small_onnx, device="cpu", calibration=rig)
+    ov = Segmenter(small_onnx, device="openvino", calibration=rig, openvino=OpenVINOConfig(cache_dir=tmp_path))
+    assert ov.session.providers[0] == OPENVINO
+    for seed in range(3):
+        s = synthetic_scene(rig, seed=seed)
+        a, b = cpu.segment(s.rgb, s.depth, s.thermal), ov.segment(s.rgb, s.depth, s.thermal)
+        assert np.array_equal(a.labels, b.labels)
+        assert np.allclose(a.confidence, b.confidence, atol=1e-4)

@@ -1,0 +1,114 @@
+"""The speed/agreement plot and the INT8 weight-set table: points and rows from the records,
+nothing typed by hand."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import pytest
+
+from omniunet_bench import bench, plot, table
+from omniunet_bench.records import BenchRecord
+
+RESULTS = bench.RESULTS
+XEON = "Intel(R) Xeon(R) Processor"
+
+
+def row(name: str, met: bool, host: str = XEON, sha_int8: str = "i" * 64, sha_fp32: str = "f" * 64) -> dict:
+    """A weight-set row as ``benchmarks/int8_weight_sets.py`` writes it (the keys read here)."""
+    return {
+        "set": name, "architecture": "published", "size": [720, 900], "target": 0.99, "met": met,
+        "method": "percentile", "agreement_full": {"mean": 0.9057, "worst": 0.9050},
+        "agreement_weights_only": 0.95, "agreement": {"mean": 0.9685 if not met else 0.9921, "worst": 0.968},
+        "ms_per_frame": {"fp32": 1200.0, "int8": 900.0}, "kept_nodes": 85, "n_nodes": 175,
+        "export_s": {"total": 337.4}, "peak_rss_mb": {"int8": 7514.2}, "host": host,
+        "sha256": {"fp32": sha_fp32, "int8": sha_int8},
+        "fp16": {"agreement": {"mean": 0.9981, "worst": 0.9977}, "target": 0.995, "met": True, "sha256": "h" * 64,
+                 "ms_per_frame": 700.0},
+    }
+
+
+def test_points_of_a_peer_record_and_weight_set_rows():
+    records = [(p.name, BenchRecord.from_json(p.read_text())) for p in sorted(RESULTS.glob("*.json"))]
+    peer_rec = [(n, r) for n, r in records if r.peers]
+    assert peer_rec, "the recorded peer run"
+    name, rec = peer_rec[0]
+    host = rec.host.cpu_model
+    rows = [("a.json", row("timm", met=False, host=host)), ("b.json", row("timm", met=True, host="AMD EPYC"))]
+    drawn, points, target = plot.collect(records, rows, host=host)
+    assert drawn == host and target == 0.99
+    by = {(p.variant, p.source): p for p in points}
+    ours = by[("ORT FP32", name)]
+    assert ours.ms == rec.ours.mean_ms and ours.agreement == 1.0 and ours.weights == plot.UNTRAINED
+    assert by[("torch eager", name)].ms == rec.baseline.stats.mean_ms
+    for p in rec.peers:
+        pt = by[(f"{p.title} ({p.precision})", name)]
+        assert (pt.ms, pt.agreement) == (p.stats.mean_ms, p.label_agreement)
+    int8 = by[("ORT INT8 (weight-set run)", "a.json")]
+    assert int8.refused and int8.agreement == 0.9685 and int8.ms == 900.0 and int8.weights == "timm"
+    fp16 = by[("ORT FP16 (weight-set run)", "a.json")]
+    assert not fp16.refused and (fp16.ms, fp16.agreement) == (700.0, 0.9981)
+    assert not any(p.source == "b.json" for p in points)  # another host's row is not drawn
+    assert all(r.host.cpu_model == host for n, r in records if any(p.source == n for p in points))
+
+
+def test_an_int8_record_takes_its_rows_agreement_and_weight_set():
+    rec = BenchRecord.from_json(next(p for p in sorted(RESULTS.glob("*.json"))
+                                     if BenchRecord.from_json(p.read_text()).model.precision == "int8").read_text())
+    host = rec.host.cpu_model
+    r = row("kaiming", met=True, host=host, sha_int8=rec.model.sha256)
+    _, points, _ = plot.collect([("int8.json", rec)], [("rows.json", r)], host=host)
+    ours = [p for p in points if p.source == "int8.json" and p.variant == "ORT INT8"]
+    assert len(ours) == 1 and ours[0].agreement == 0.9921 and ours[0].weights == "kaiming"
+    # Without a row for its file, an INT8 record has no agreement to draw: only its baseline is.
+    _, points, _ = plot.collect([("int8.json", rec)], [], host=host)
+    assert [p.variant for p in points] == ["torch eager"]
+
+
+def test_unknown_host_is_refused():
+    with pytest.raises(SystemExit, match="no record from a host matching 'Jetson AGX'"):
+        plot.collect([], [("a.json", row("timm", met=True))], host="Jetson AGX")
+
+
+def test_render_writes_the_png(tmp_path):
+    pytest.importorskip("matplotlib")
+    points = [plot.Point("timm", "ORT FP32", 1200.0, 1.0, "a"), plot.Point("timm", "ORT INT8", 900.0, 0.968, "a", True)]
+    out = plot.render(points, XEON, 0.99, tmp_path / "p.png")
+    img = cv2.imread(str(out))
+    assert img is not None and img.shape == (720, 1080, 3)
+
+
+def test_update_plot_without_matplotlib_is_one_line(monkeypatch, capsys, tmp_path):
+    import builtins
+
+    real = builtins.__import__
+
+    def no_matplotlib(name, *a, **k):
+        if name == "matplotlib" or name.startswith("matplotlib."):
+            raise ImportError("No module named 'matplotlib'")
+        return real(name, *a, **k)
+
+    monkeypatch.setattr(builtins, "__import__", no_matplotlib)
+    assert plot.update_plot(RESULTS, tmp_path / "p.png") is None
+    assert capsys.readouterr().err.strip().splitlines() == [
+        "omniunet-bench: the speed/agreement plot needs matplotlib (pip install 'omniunet-edge[bench]'); not drawn"]
+    assert not (tmp_path / "p.png").exists()
+
+
+def test_int8_table_rows(tmp_path):
+    (tmp_path / "int8").mkdir()
+    (tmp_path / "int8" / "x.json").write_text(json.dumps([row("timm", met=False), row("outlier", met=True)]))
+    rows = plot.load_weight_set_rows(tmp_path)
+    text = table.render_int8(rows)
+    lines = text.splitlines()
+    assert len(lines) == 4
+    assert lines[2] == (f"| x.json | {XEON} | timm (published) | 720x900 | percentile | 90.57 % | 95.00 % | 96.85 %"
+                        " (96.80 %) | refused (99 %) | 1200 | 900 | 0.750 | 85/175 | 337 | 7514 | 99.81 % (met) | 700 |")
+    assert "| met (99 %) |" in lines[3] and "99.21 %" in lines[3]
+
+
+def test_readme_int8_table_is_current():
+    readme = (RESULTS.parent / "README.md").read_text()
+    between = readme[readme.index(table.INT8_BEGIN) + len(table.INT8_BEGIN) + 1: readme.index(table.INT8_END)]
+    assert between == table.render_int8(plot.load_weight_set_rows(RESULTS)) + "\n"
