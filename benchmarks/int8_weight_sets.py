@@ -185,7 +185,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="also lower to FP16, gate it and time it beside (default on)")
     p.add_argument("--runs", type=int, default=5, help="interleaved latency runs per graph (default %(default)s)")
     p.add_argument("--keep", type=Path, metavar="DIR", help="keep the checkpoints and graphs in DIR")
-    p.add_argument("--json", type=Path, help="write the rows here (default: benchmarks/results/int8_weight_sets_HxW.json)")
+    p.add_argument("--json", type=Path, help="write the rows here (default: benchmarks/results/int8/STAMP_weight_sets_HxW.json)")
     args = p.parse_args(argv)
     sets = [s for s in args.sets.split(",") if s]
     unknown = [s for s in sets if s not in WEIGHT_SETS]
@@ -194,14 +194,6 @@ def main(argv: list[str] | None = None) -> int:
     small = (72, 104)
     args.height = args.height or (small[0] if args.small else 720)
     args.width = args.width or (small[1] if args.small else 900)
-
-    handler = logging.StreamHandler(sys.stderr)
-    handler.setFormatter(logging.Formatter("%(asctime)s %(message)s", "%H:%M:%S"))
-    for name in ("omniunet_export", "omniunet_edge"):
-        lg = logging.getLogger(name)
-        lg.addHandler(handler)
-        lg.setLevel(logging.INFO)
-        lg.propagate = False
 
     from omniunet_export.model import OmniUnetConfig
 
@@ -224,5 +216,17 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def _log_to_stderr() -> None:
+    """The export's progress lines, timed, on stderr (the script's own process only)."""
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("%(asctime)s %(message)s", "%H:%M:%S"))
+    for name in ("omniunet_export", "omniunet_edge"):
+        lg = logging.getLogger(name)
+        lg.addHandler(handler)
+        lg.setLevel(logging.INFO)
+        lg.propagate = False
+
+
 if __name__ == "__main__":
+    _log_to_stderr()
     sys.exit(main())

@@ -94,6 +94,11 @@ class Segmenter:
         threads: CPU intra-op threads, an integer 1..1024; default the physical cores.
         tensorrt, cuda, openvino: provider settings (``TensorRTConfig``, ``CUDAConfig``,
             ``OpenVINOConfig``).
+        flush_denormals: the model's CPU threads flush denormal floats to zero (see
+            :class:`~omniunet_edge.session.ModelSession`: 1.9x faster FP32 on small weights,
+            labels unchanged). Off by default: ONNX Runtime sets the mode on the creating
+            thread too, which an embedding process inherits. The project's CLIs, service and
+            ROS node turn it on.
         stats_window: frames kept for :meth:`stats`, an integer >= 1.
         deadline_ms: default per-frame deadline; a result that takes longer is still
             returned, marked ``late`` and counted in :meth:`stats`. None: no deadline.
@@ -124,6 +129,7 @@ class Segmenter:
         tensorrt: TensorRTConfig | None = None,
         cuda: CUDAConfig | None = None,
         openvino: OpenVINOConfig | None = None,
+        flush_denormals: bool = False,
         stats_window: int = 1000,
         deadline_ms: float | None = None,
     ) -> None:
@@ -140,7 +146,7 @@ class Segmenter:
             raise InputError(f"calibration must be a Calibration, the path of a calibration JSON or None,"
                              f" got {type(calibration).__name__}")
         self.session = ModelSession(model_path, device, threads=threads, tensorrt=tensorrt, cuda=cuda,
-                                    openvino=openvino)
+                                    openvino=openvino, flush_denormals=flush_denormals)
         self.model_path = self.session.path
         self.info = self.session.info
         self.size = self.session.size

@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from . import contract
-from .checks import MAX_THREADS, check_count, check_instance, output_fault
+from .checks import MAX_THREADS, check_count, check_flag, check_instance, output_fault
 from .contract import ModelInfo, sha256_file
 from .engines import BuildRecord, PrebuiltEngine, build_watch, choose_model_file, ep_context_options, read_metadata
 from .errors import InputError, ModelError, OmniUnetError, ProviderError, one_line
@@ -52,6 +52,9 @@ from .providers import (
 log = logging.getLogger(__name__)
 
 _ORT_TYPES = {"float32": "tensor(float)", "uint8": "tensor(uint8)"}
+#: ``flush_denormals`` of the project's own processes, which embed nothing else: the CLIs,
+#: the service, the readiness check, the benchmark's ours side and the ROS node.
+OWN_PROCESS_FLUSH_DENORMALS = True
 _WANTED = [contract.OUTPUT_LABELS, contract.OUTPUT_CONFIDENCE]
 
 
@@ -65,6 +68,14 @@ class ModelSession:
             lacks, or whose provider ONNX Runtime cannot create for this model, raises.
         threads: CPU intra-op threads (OpenVINO's inference threads); default the physical cores.
         tensorrt, cuda, openvino: provider settings.
+        flush_denormals: ONNX Runtime's ``session.set_denormal_as_zero``: the CPU threads that
+            run the model flush denormal floats to zero (FTZ/DAZ). Weights of small magnitude
+            (timm's init) make denormal activations, each many times slower on x86: the FP32
+            graph of such a weight set took 2022 ms a frame without, 1076 ms with, labels
+            equal on every held-out frame. ONNX Runtime also sets the mode on the thread that
+            creates the session, and threads it starts later inherit it, so it changes the
+            embedding process: off by default in the library; the project's own processes
+            (:data:`OWN_PROCESS_FLUSH_DENORMALS`) turn it on.
 
     Raises:
         ModelError: ``model_path`` is not a path, or the file is missing, corrupt, or not an
@@ -77,7 +88,7 @@ class ModelSession:
 
     def __init__(self, model_path: str | Path, device: str = "auto", *, threads: int | None = None,
                  tensorrt: TensorRTConfig | None = None, cuda: CUDAConfig | None = None,
-                 openvino: OpenVINOConfig | None = None) -> None:
+                 openvino: OpenVINOConfig | None = None, flush_denormals: bool = False) -> None:
         import onnxruntime as ort
 
         if not isinstance(model_path, (str, os.PathLike)):
@@ -88,6 +99,7 @@ class ModelSession:
         check_instance("tensorrt", tensorrt, TensorRTConfig)
         check_instance("cuda", cuda, CUDAConfig)
         check_instance("openvino", openvino, OpenVINOConfig)
+        flush_denormals = check_flag("flush_denormals", flush_denormals)
         try:
             path = Path(model_path)
             exists, is_file = path.exists(), path.is_file()
@@ -104,6 +116,9 @@ class ModelSession:
         so.intra_op_num_threads = threads
         so.log_severity_level = 3
         so.add_session_config_entry("session.record_ep_graph_assignment_info", "1")
+        if flush_denormals:
+            so.add_session_config_entry("session.set_denormal_as_zero", "1")
+        self.flush_denormals = flush_denormals
         self.tensorrt_plan = (tensorrt_plan(path, tensorrt or TensorRTConfig())
                               if TENSORRT in self.providers_requested else None)
         provider_args = self._provider_args(cuda or CUDAConfig(), openvino or OpenVINOConfig(), threads)

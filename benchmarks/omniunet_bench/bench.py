@@ -27,6 +27,7 @@ import numpy as np
 
 from omniunet_edge.calibration import Calibration
 from omniunet_edge.contract import ModelInfo, sha256_file
+from omniunet_edge.errors import one_line
 from omniunet_edge.sample import rig_for
 
 from . import __version__, records
@@ -314,10 +315,14 @@ def project(model: Path, mode: Mode, precision: str) -> ProjectionRecord:
     import onnx
 
     try:
+        if not mode.has_peak(precision):
+            roofline([], mode, precision)  # refuses with its reason, before a graph is read
         costs = count_graph(onnx.load(str(model)), precision)
         return Roofline.from_dict(roofline(costs, mode, precision).to_dict())
     except ValueError as exc:
         return ProjectionUnavailable(kind="projection unavailable", reason=str(exc))
+    except onnx.shape_inference.InferenceError as exc:  # a graph ONNX's shape inference refuses
+        return ProjectionUnavailable(kind="projection unavailable", reason=one_line(f"InferenceError: {exc}"))
 
 
 def _model_info(path: Path) -> ModelInfo:

@@ -150,6 +150,7 @@ def _rate(args: argparse.Namespace, argv: list[str], host, profile) -> int:
     from omniunet_edge.calibration import Calibration
     from omniunet_edge.sample import rig_for_model
     from omniunet_edge.segmenter import Segmenter
+    from omniunet_edge.session import OWN_PROCESS_FLUSH_DENORMALS
 
     from .bench import ort_device
     from .rate import run_rate, write_rate_record
@@ -159,7 +160,8 @@ def _rate(args: argparse.Namespace, argv: list[str], host, profile) -> int:
     model = resolve_model(args)
     rig = Calibration.load(args.calibration) if args.calibration else rig_for_model(model)
     # Through the service, the local Segmenter only describes the model and supplies the rig.
-    seg = Segmenter(model, device="cpu" if args.service else ort_device(profile), calibration=rig)
+    seg = Segmenter(model, device="cpu" if args.service else ort_device(profile), calibration=rig,
+                    flush_denormals=OWN_PROCESS_FLUSH_DENORMALS)
     record = run_rate(seg, args.rate, args.duration, host, argv, service=args.service)
     print(record.line())
     _save(args, record, write_rate_record)

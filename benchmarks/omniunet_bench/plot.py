@@ -17,8 +17,10 @@ Points come from two kinds of record, nothing typed by hand:
 Weight sets are told apart by colour (a record's weight set is its weight-set row's, matched
 by SHA-256, else "untrained" for the project's own weights), variants by marker. The x-axis is
 absolute ms/frame, so only one host is drawn: the newest record's, or the one ``--host``
-names. A peer's agreement is against ours in its run, so peers are drawn only beside an FP32
-graph of ours.
+names; of several rows of one weight set, architecture and size, the newest; of several
+harness records of one model file, each side (ours, the baseline, a peer)
+is drawn from the newest record that ran it. A peer's agreement
+is against ours in its run, so peers are drawn only beside an FP32 graph of ours.
 """
 
 from __future__ import annotations
@@ -57,6 +59,31 @@ def load_weight_set_rows(results: Path) -> list[tuple[str, dict]]:
     return rows
 
 
+@dataclass(frozen=True)
+class Graph:
+    """What the weight-set rows say of one graph file (by SHA-256)."""
+
+    weights: str
+    precision: str
+    agreement: float
+    met: bool
+
+
+def graph_index(rows: list[tuple[str, dict]]) -> dict[str, Graph]:
+    """SHA-256 -> :class:`Graph` of every graph the rows made (later rows win)."""
+    out: dict[str, Graph] = {}
+    for _, row in sorted(rows, key=lambda nr: nr[0]):
+        sha = row.get("sha256") or {}
+        if "fp32" in sha:
+            out[sha["fp32"]] = Graph(row["set"], "fp32", 1.0, True)
+        if "int8" in sha and row.get("agreement"):
+            out[sha["int8"]] = Graph(row["set"], "int8", row["agreement"]["mean"], row["met"])
+        fp16 = row.get("fp16")
+        if fp16:
+            out[fp16["sha256"]] = Graph(row["set"], "fp16", fp16["agreement"]["mean"], fp16["met"])
+    return out
+
+
 def _host_of(r: BenchRecord) -> str:
     return r.host.jetson_model or r.host.gpu_name or r.host.cpu_model
 
@@ -74,46 +101,46 @@ def collect(records: list[tuple[str, BenchRecord]], rows: list[tuple[str, dict]]
         if not match:
             raise SystemExit(f"no record from a host matching {host!r}; hosts: {', '.join(sorted(set(hosts)))}")
         host = match[0]
-    weights_by_sha, agreement_by_sha = {}, {}
+    graphs = graph_index([(n, row) for n, row in rows if row.get("host", "") == host])
     points: list[Point] = []
     target = None
-    for name, row in rows:
-        if row.get("host", "") != host:
-            continue
+    latest: dict[tuple, tuple[str, dict]] = {}  # the newest row of each weight set, architecture and size
+    for name, row in sorted(rows, key=lambda nr: nr[0]):
+        if row.get("host", "") == host:
+            latest[(row["set"], row.get("architecture"), tuple(row.get("size", ())))] = (name, row)
+    for name, row in latest.values():
         target = row.get("target", target)
-        ws = row["set"]
-        for sha in (row.get("sha256") or {}).values():
-            weights_by_sha[sha] = ws
-        if row.get("agreement") and (row.get("sha256") or {}).get("int8"):
-            agreement_by_sha[row["sha256"]["int8"]] = row["agreement"]["mean"]
-        ms = row["ms_per_frame"]
+        ws, ms = row["set"], row["ms_per_frame"]
         points.append(Point(ws, "ORT FP32 (weight-set run)", ms["fp32"], 1.0, name))
         points.append(Point(ws, "ORT INT8 (weight-set run)", ms["int8"], row["agreement"]["mean"], name,
                             refused=not row["met"]))
         fp16 = row.get("fp16")
         if fp16:
-            weights_by_sha[fp16["sha256"]] = ws
-            agreement_by_sha[fp16["sha256"]] = fp16["agreement"]["mean"]
             points.append(Point(ws, "ORT FP16 (weight-set run)", fp16["ms_per_frame"], fp16["agreement"]["mean"], name,
                                 refused=not fp16["met"]))
-    for name, r in records:
+    drawn: set[tuple[str, str]] = set()  # (model file, variant): the newest record draws it
+
+    def add(sha: str, point: Point) -> None:
+        if (sha, point.variant) not in drawn:
+            drawn.add((sha, point.variant))
+            points.append(point)
+
+    for name, r in sorted(records, key=lambda nr: nr[0], reverse=True):  # file names start with their UTC time
         if _host_of(r) != host:
             continue
-        ws = weights_by_sha.get(r.model.sha256, UNTRAINED if r.model.untrained else "trained")
-        prec = r.model.precision.upper()
-        if r.model.precision == "fp32":
-            agreement = 1.0
-        else:
-            agreement = agreement_by_sha.get(r.model.sha256)
+        sha = r.model.sha256
+        g = graphs.get(sha)
+        ws = g.weights if g else UNTRAINED if r.model.untrained else "trained"
+        agreement, refused = (1.0, False) if r.model.precision == "fp32" else (g.agreement, not g.met) if g else (None, False)
         if agreement is not None:
-            points.append(Point(ws, f"ORT {prec}", r.ours.mean_ms, agreement, name))
+            add(sha, Point(ws, f"ORT {r.model.precision.upper()}", r.ours.mean_ms, agreement, name, refused=refused))
         if r.baseline is not None:
-            points.append(Point(ws, "torch eager", r.baseline.stats.mean_ms, 1.0, name))
+            add(sha, Point(ws, "torch eager", r.baseline.stats.mean_ms, 1.0, name))
         if r.model.precision != "fp32":
             continue
         for p in r.peers:
             if p.stats is not None and p.label_agreement is not None:
-                points.append(Point(ws, f"{p.title} ({p.precision})", p.stats.mean_ms, p.label_agreement, name))
+                add(sha, Point(ws, f"{p.title} ({p.precision})", p.stats.mean_ms, p.label_agreement, name))
     return host, points, target
 
 

@@ -12,6 +12,7 @@ from omniunet_edge.cli.common import add_device
 from omniunet_edge.errors import OmniUnetError
 from omniunet_edge.sample import rig_for_model
 from omniunet_edge.segmenter import Segmenter
+from omniunet_edge.session import OWN_PROCESS_FLUSH_DENORMALS
 
 from .soak import MAX_P99_DRIFT, MAX_RSS_GROWTH_PCT, run_soak, small_model
 
@@ -59,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
                   file=sys.stderr)
             return 1
         cal = Calibration.load(args.calibration) if args.calibration else rig_for_model(model)
-        seg = Segmenter(model, device=args.device, calibration=cal)
+        seg = Segmenter(model, device=args.device, calibration=cal, flush_denormals=OWN_PROCESS_FLUSH_DENORMALS)
         if seg.calibration is None:
             print(f"omniunet-soak: no built-in rig crops to {seg.size}; pass --calibration", file=sys.stderr)
             return 2

@@ -57,10 +57,12 @@ def ours_worker(conn, model_path: str, device: str, pipeline: bool, rig: dict | 
         from omniunet_edge.calibration import Calibration
         from omniunet_edge.sample import synthetic_scene
         from omniunet_edge.segmenter import Segmenter
+        from omniunet_edge.session import OWN_PROCESS_FLUSH_DENORMALS
         from omniunet_export.reference import rule_input  # torch-free
 
         t0 = time.perf_counter()
-        seg = Segmenter(model_path, device=device, calibration=Calibration.from_dict(rig) if rig else None)
+        seg = Segmenter(model_path, device=device, calibration=Calibration.from_dict(rig) if rig else None,
+                        flush_denormals=OWN_PROCESS_FLUSH_DENORMALS)
         session_s = time.perf_counter() - t0
         h, w = seg.size
         frames = None

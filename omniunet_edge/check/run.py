@@ -217,11 +217,13 @@ def run_check(opts: CheckOptions, *, host_root: Path = Path("/")) -> CheckReport
     """Run the check. Raises OmniUnetError (one line) for a file or folder that cannot be
     used; a model that runs but misbehaves gives a report whose verdict is ``not fit``."""
     from ..segmenter import Segmenter
+    from ..session import OWN_PROCESS_FLUSH_DENORMALS
 
     notes: list[str] = []
     cal = Calibration.load(opts.calibration) if opts.calibration else rig_of(Path(opts.model))
     t0 = time.perf_counter()
-    seg = Segmenter(opts.model, device=opts.device, calibration=cal, threads=opts.threads)
+    seg = Segmenter(opts.model, device=opts.device, calibration=cal, threads=opts.threads,
+                    flush_denormals=OWN_PROCESS_FLUSH_DENORMALS)
     session_build_ms = (time.perf_counter() - t0) * 1e3
     info, path = seg.info, Path(seg.model_path)
     primary = seg.providers[0]

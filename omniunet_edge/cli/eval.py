@@ -58,6 +58,7 @@ def main(argv: list[str] | None = None) -> int:
     from ..eval.report import format_report, write_outputs
     from ..frames import LabelledSet
     from ..segmenter import Segmenter
+    from ..session import OWN_PROCESS_FLUSH_DENORMALS
 
     progress = None if args.no_progress else _progress
 
@@ -76,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
             keep = ",".join(m for m in modalities if f"{m}s/" not in missing)
             raise InputError(f"{args.data} has no {' or '.join(missing)} folder for --modalities"
                              f" {','.join(modalities)}; to score without it, give --modalities {keep}")
-        seg = Segmenter(args.model, device=args.device)
+        seg = Segmenter(args.model, device=args.device, flush_denormals=OWN_PROCESS_FLUSH_DENORMALS)
         ev = evaluate(seg, args.data, split=args.split, modalities=modalities, limit=args.limit, progress=progress)
         extra = {"model": str(args.model), "data": str(args.data), "model_modalities": list(seg.info.modalities),
                  "providers": seg.providers, "untrained": seg.info.untrained}

@@ -193,9 +193,10 @@ def _segmenter(model: Path, args: argparse.Namespace, calibration):
     choose it."""
     from ..sample import rig_for_model
     from ..segmenter import Segmenter
+    from ..session import OWN_PROCESS_FLUSH_DENORMALS
 
     return Segmenter(model, device=args.device, calibration=calibration or rig_for_model(model),
-                     depth_scale=args.depth_scale)
+                     depth_scale=args.depth_scale, flush_denormals=OWN_PROCESS_FLUSH_DENORMALS)
 
 
 def _progress(items):

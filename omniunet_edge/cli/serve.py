@@ -116,11 +116,12 @@ def _prebuild(args: argparse.Namespace) -> int:
     from ..calibration import Calibration
     from ..providers import TensorRTConfig
     from ..segmenter import Segmenter
+    from ..session import OWN_PROCESS_FLUSH_DENORMALS
 
     try:
         cal = Calibration.load(args.calibration) if args.calibration else None
         seg = Segmenter(args.model, device=args.device, calibration=cal, deadline_ms=args.deadline_ms,
-                        tensorrt=TensorRTConfig(dump_ep_context=True))
+                        tensorrt=TensorRTConfig(dump_ep_context=True), flush_denormals=OWN_PROCESS_FLUSH_DENORMALS)
         first = seg.warmup()
         again = seg.warmup()
     except (OmniUnetError, OSError) as exc:
@@ -134,13 +135,15 @@ def _prebuild(args: argparse.Namespace) -> int:
 def _serve(args: argparse.Namespace, limits, stop: threading.Event) -> int:
     from ..calibration import Calibration
     from ..segmenter import Segmenter
+    from ..session import OWN_PROCESS_FLUSH_DENORMALS
     from ..serve.server import DrainTimeout, SocketClaim, serve
 
     claim = None
     try:
         claim = SocketClaim(args.socket)  # before the model loads: a second instance is refused at once
         cal = Calibration.load(args.calibration) if args.calibration else None
-        seg = Segmenter(args.model, device=args.device, calibration=cal, deadline_ms=args.deadline_ms)
+        seg = Segmenter(args.model, device=args.device, calibration=cal, deadline_ms=args.deadline_ms,
+                        flush_denormals=OWN_PROCESS_FLUSH_DENORMALS)
         if stop.is_set():
             return 0
         serve(seg, args.socket, stop, limits=limits, drain_timeout=args.drain_timeout, claim=claim,

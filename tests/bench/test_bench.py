@@ -264,3 +264,21 @@ def test_model_with_the_checkpoint_it_came_from(small_state_dict, tmp_path, caps
     assert rc == 1 and err[-1].startswith(f"omniunet-bench: {model} was exported from checkpoint ")
     assert err[-1].endswith(f"not from {other} ({__import__('hashlib').sha256(other.read_bytes()).hexdigest()[:12]});"
                             " the baseline would run another network")
+
+
+def test_projection_of_a_graph_shape_inference_refuses(small_onnx, tmp_path):
+    """An FP16 graph of ONNX Runtime's converter fails ONNX shape inference (a value_info
+    keeps float32 where the tensor is float16): the record says there is no projection, the
+    run does not end in a traceback (it did, after every round had run). A mode without a
+    peak for the precision says so without reading the graph."""
+    from omniunet_bench.records import ProjectionUnavailable
+    from omniunet_export.precision import convert_fp16
+
+    fp16 = convert_fp16(small_onnx, tmp_path / "fp16.onnx")
+    with_peak = Mode("m", fp32_tflops=0.2, memory_gbs=25.0, fp16_tensor_tflops=1.0)
+    p = bench.project(fp16, with_peak, "fp16")
+    assert isinstance(p, ProjectionUnavailable)
+    assert p.reason.startswith("InferenceError: [TypeInferenceError] Inferred elem type differs") and "\n" not in p.reason
+    no_peak = bench.project(tmp_path / "missing.onnx", Mode("m", fp32_tflops=0.2, memory_gbs=25.0), "fp16")
+    assert isinstance(no_peak, ProjectionUnavailable)
+    assert no_peak.reason == "mode m has no fp16 peak; an fp32-peak projection would not bound it"

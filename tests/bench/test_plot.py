@@ -33,7 +33,7 @@ def test_points_of_a_peer_record_and_weight_set_rows():
     records = [(p.name, BenchRecord.from_json(p.read_text())) for p in sorted(RESULTS.glob("*.json"))]
     peer_rec = [(n, r) for n, r in records if r.peers]
     assert peer_rec, "the recorded peer run"
-    name, rec = peer_rec[0]
+    name, rec = peer_rec[-1]  # the newest: an older record of the same file is not drawn
     host = rec.host.cpu_model
     rows = [("a.json", row("timm", met=False, host=host)), ("b.json", row("timm", met=True, host="AMD EPYC"))]
     drawn, points, target = plot.collect(records, rows, host=host)
@@ -50,6 +50,8 @@ def test_points_of_a_peer_record_and_weight_set_rows():
     fp16 = by[("ORT FP16 (weight-set run)", "a.json")]
     assert not fp16.refused and (fp16.ms, fp16.agreement) == (700.0, 0.9981)
     assert not any(p.source == "b.json" for p in points)  # another host's row is not drawn
+    _, points, _ = plot.collect(records, [("z.json", row("timm", met=True, host=host)), *rows], host=host)
+    assert {p.source for p in points if "weight-set" in p.variant} == {"z.json"}  # the newer row (by name) of the set
     assert all(r.host.cpu_model == host for n, r in records if any(p.source == n for p in points))
 
 
@@ -60,7 +62,13 @@ def test_an_int8_record_takes_its_rows_agreement_and_weight_set():
     r = row("kaiming", met=True, host=host, sha_int8=rec.model.sha256)
     _, points, _ = plot.collect([("int8.json", rec)], [("rows.json", r)], host=host)
     ours = [p for p in points if p.source == "int8.json" and p.variant == "ORT INT8"]
-    assert len(ours) == 1 and ours[0].agreement == 0.9921 and ours[0].weights == "kaiming"
+    assert len(ours) == 1 and ours[0].agreement == 0.9921 and ours[0].weights == "kaiming" and not ours[0].refused
+    refused = row("kaiming", met=False, host=host, sha_int8=rec.model.sha256)
+    _, points, _ = plot.collect([("int8.json", rec)], [("rows.json", refused)], host=host)
+    assert [p.refused for p in points if p.source == "int8.json" and p.variant == "ORT INT8"] == [True]
+    # Of two records of one file, the newer is drawn.
+    _, points, _ = plot.collect([("2.json", rec), ("1.json", rec)], [("rows.json", r)], host=host)
+    assert {p.source for p in points if p.variant in ("ORT INT8", "torch eager")} == {"2.json"}
     # Without a row for its file, an INT8 record has no agreement to draw: only its baseline is.
     _, points, _ = plot.collect([("int8.json", rec)], [], host=host)
     assert [p.variant for p in points] == ["torch eager"]
@@ -112,3 +120,22 @@ def test_readme_int8_table_is_current():
     readme = (RESULTS.parent / "README.md").read_text()
     between = readme[readme.index(table.INT8_BEGIN) + len(table.INT8_BEGIN) + 1: readme.index(table.INT8_END)]
     assert between == table.render_int8(plot.load_weight_set_rows(RESULTS)) + "\n"
+
+
+def test_weight_set_runs_in_the_harness():
+    """A harness record of a weight set's graph gets its row's weight set and agreement; a
+    record of any other file is not in that table."""
+    records = [(p.name, BenchRecord.from_json(p.read_text())) for p in sorted(RESULTS.glob("*.json"))]
+    name, rec = next((n, r) for n, r in records if r.model.precision == "int8" and r.baseline is not None)
+    rows = [("rows.json", row("kaiming", met=False, sha_int8=rec.model.sha256))]
+    lines = table.render_weight_set_runs([(name, rec), *[(n, r) for n, r in records if n != name]], rows).splitlines()
+    ratio = rec.ratios.get(bench.Ratio.OURS_OVER_BASELINE)
+    assert lines[2:] == [f"| {name} | kaiming | int8 | 96.85 % | refused | {rec.baseline.stats.mean_ms:.1f}"
+                         f" | {rec.ours.mean_ms:.1f} | {ratio:.3f} |"]
+
+
+def test_readme_weight_set_runs_table_is_current():
+    readme = (RESULTS.parent / "README.md").read_text()
+    between = readme[readme.index(table.SETS_BEGIN) + len(table.SETS_BEGIN) + 1: readme.index(table.SETS_END)]
+    assert between == table.render_weight_set_runs(table.load_records(RESULTS),
+                                                   plot.load_weight_set_rows(RESULTS)) + "\n"

@@ -109,7 +109,7 @@ def test_refusal_names_the_search_and_its_best(outlier_onnx, tmp_path):
     full = float(msg.split("agrees with FP32 on ")[1].split(" %")[0])
     assert full < best < 99.999
     with pytest.raises(ExportError, match=r"the mixed-precision search was off; 8-bit weights alone \(activations in"
-                                          r" FP32\) agree on \d+\.\d\d %(, so the weights .*)?; at least 99.00 % is required"):
+                                          r" FP32\) agree on \d+\.\d\d %; at least 99.00 % is required"):
         precision.lower_precision(outlier_onnx, tmp_path / "q.onnx", "int8", height=H, width=W,
                                   int8_calibration="minmax", int8_search=False)
     with pytest.raises(ExportError, match="time budget spent"):

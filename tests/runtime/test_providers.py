@@ -159,3 +159,35 @@ def test_openvino_device_gives_the_cpu_providers_maps(small_onnx, tmp_path):
         a, b = cpu.segment(s.rgb, s.depth, s.thermal), ov.segment(s.rgb, s.depth, s.thermal)
         assert np.array_equal(a.labels, b.labels)
         assert np.allclose(a.confidence, b.confidence, atol=1e-4)
+
+
+_DENORMAL_PROBE = """
+import sys, numpy as np
+from omniunet_edge.segmenter import Segmenter
+from omniunet_edge.errors import InputError
+x = np.array([1e-40], np.float32)
+assert x[0] * np.float32(2) != 0  # IEEE denormals before
+flush = sys.argv[2] == "1"
+seg = Segmenter(sys.argv[1], device="cpu", flush_denormals=flush)
+entry = seg.session._session.get_session_options().get_session_config_entry("session.set_denormal_as_zero") \\
+    if flush else None
+print(seg.session.flush_denormals, entry, float(x[0] * np.float32(2)) == 0.0)
+try:
+    Segmenter(sys.argv[1], device="cpu", flush_denormals="yes")
+except InputError as exc:
+    print(exc)
+"""
+
+
+@pytest.mark.parametrize("flush", [False, True])
+def test_flush_denormals_and_what_it_does_to_the_calling_thread(small_onnx, flush):
+    """In a process of its own: by default the Segmenter leaves the caller's IEEE denormals
+    alone; ``flush_denormals=True`` sets ONNX Runtime's ``session.set_denormal_as_zero``,
+    which flushes them on the creating thread too (why the library leaves it off)."""
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", _DENORMAL_PROBE, str(small_onnx), "1" if flush else "0"],
+                         capture_output=True, text=True, timeout=120, check=True).stdout.splitlines()
+    assert out[0] == ("True 1 True" if flush else "False None False")
+    assert out[1] == "flush_denormals must be True or False, got 'yes'"

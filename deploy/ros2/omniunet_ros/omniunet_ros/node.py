@@ -44,6 +44,7 @@ from omniunet_edge.ros.messages import (
     thermal_missing,
 )
 from omniunet_edge.segmenter import Segmenter
+from omniunet_edge.session import OWN_PROCESS_FLUSH_DENORMALS
 
 
 class OmniUnetNode(Node):
@@ -59,7 +60,8 @@ class OmniUnetNode(Node):
             raise OmniUnetError("parameter 'model' (path of the exported .onnx) is required")
         calibration = Calibration.load(p["calibration_file"]) if p["calibration_file"] else None
         self.seg = Segmenter(p["model"], device=p["device"], calibration=calibration,
-                             depth_scale=p["depth_scale"], deadline_ms=p["deadline_ms"] or None)
+                             depth_scale=p["depth_scale"], deadline_ms=p["deadline_ms"] or None,
+                             flush_denormals=OWN_PROCESS_FLUSH_DENORMALS)
         self.get_logger().info(f"warming up {p['model']} on {self.seg.providers[0]}")
         self.get_logger().info(f"first run {self.seg.warmup():.0f} ms")
         self.thermal_scale = (p["thermal_scale"], p["thermal_offset"])

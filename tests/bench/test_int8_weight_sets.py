@@ -1,0 +1,59 @@
+"""``benchmarks/int8_weight_sets.py`` end to end on the reduced architecture: the rows it
+writes are the ones the INT8 table and the speed/agreement plot read, and the graphs it keeps
+are what the harness can time."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+from omniunet_bench import plot, table
+
+SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "int8_weight_sets.py"
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    spec = importlib.util.spec_from_file_location("int8_weight_sets", SCRIPT)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    tmp = tmp_path_factory.mktemp("sets")
+    out, keep = tmp / "int8" / "rows.json", tmp / "keep"
+    out.parent.mkdir()
+    assert mod.main(["--small", "--sets", "outlier", "--runs", "1", "--json", str(out), "--keep", str(keep)]) == 0
+    return json.loads(out.read_text()), keep, tmp
+
+
+def test_rows_and_kept_graphs(run):
+    from omniunet_edge.contract import ModelInfo, sha256_file
+    from omniunet_edge.engines import read_metadata
+
+    rows, keep, _ = run
+    (r,) = rows
+    assert r["set"] == "outlier" and r["architecture"] == "small" and r["size"] == [72, 104]
+    assert r["agreement_full"]["mean"] < r["target"] <= r["agreement"]["mean"] and r["met"]
+    assert r["agreement_full"]["mean"] < r["agreement_weights_only"] < 1.0
+    assert 0 < r["kept_nodes"] <= r["n_nodes"] // 2
+    for precision in ("fp32", "int8", "fp16"):
+        path = keep / f"outlier_{precision}.onnx"
+        assert ModelInfo.from_metadata(read_metadata(path)).precision == precision
+        sha = r["fp16"]["sha256"] if precision == "fp16" else r["sha256"][precision]
+        assert sha == sha256_file(path)
+    assert (keep / "outlier.pt").is_file()
+    assert r["fp16"]["met"] and r["fp16"]["agreement"]["mean"] >= r["fp16"]["target"] == 0.995
+    assert set(r["ms_per_frame"]) == {"fp32", "int8"} and r["fp16"]["ms_per_frame"] > 0
+
+
+def test_the_table_and_the_plot_read_them(run):
+    rows, _, tmp = run
+    loaded = plot.load_weight_set_rows(tmp)
+    assert [r for _, r in loaded] == rows
+    line = table.render_int8(loaded).splitlines()[2]
+    assert line.startswith(f"| rows.json | {rows[0]['host']} | outlier (small) | 72x104 | ")
+    host, points, target = plot.collect([], loaded, host=rows[0]["host"])
+    assert target == rows[0]["target"]
+    assert {p.variant for p in points} == {"ORT FP32 (weight-set run)", "ORT INT8 (weight-set run)",
+                                          "ORT FP16 (weight-set run)"}
