@@ -42,6 +42,12 @@ OUTPUT_LABELS = "labels"
 OUTPUT_CONFIDENCE = "confidence"
 INPUT_NAMES = (INPUT_IMAGE, INPUT_MODALITIES)
 OUTPUT_NAMES = (OUTPUT_LOGITS, OUTPUT_LABELS, OUTPUT_CONFIDENCE)
+#: Two implementations of one graph agree (the export's ONNX Runtime against PyTorch; another
+#: engine against ONNX Runtime's CPU provider) when every logit is within
+#: PARITY_ATOL + PARITY_RTOL * |reference| and at least PARITY_MIN_AGREEMENT of the labels are equal.
+PARITY_ATOL = 1e-3
+PARITY_RTOL = 1e-3
+PARITY_MIN_AGREEMENT = 0.999
 
 CHANNELS = ("R", "G", "B", "D", "T")
 #: The three sensors, in the order of the ``modalities`` input.

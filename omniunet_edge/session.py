@@ -139,6 +139,10 @@ class ModelSession:
         self.info = ModelInfo.from_metadata(meta)
         self._check_signature()
         self._use_binding = self._session.get_providers()[0] in (TENSORRT, CUDA)
+        #: OpenVINO's agreement with the CPU provider, measured when the session runs on it.
+        self.openvino_parity: dict[str, float] | None = None
+        if self._session.get_providers()[0] == OPENVINO:
+            self._check_openvino_parity(device, so)
 
     def _provider_args(self, cuda: CUDAConfig, openvino: OpenVINOConfig,
                        threads: int) -> list[tuple[str, dict[str, str]]]:
@@ -153,6 +157,45 @@ class ModelSession:
             else:
                 args.append((p, {}))
         return args
+
+    def _check_openvino_parity(self, device: str, so) -> None:
+        """OpenVINO's CPU plugin, even at f32, does not compute every graph as ONNX Runtime
+        does: on the reduced architecture with the fixture's rule weights it moved logits by
+        0.4 and 2 % of labels (from one compile to the next, too), where it matched the 720x900
+        exports to 100 %. So its session must agree with the CPU provider's on a seeded frame
+        (the contract's parity rule) before it is used; an explicit device refuses otherwise,
+        ``auto`` falls back to the CPU provider and says so."""
+        import onnxruntime as ort
+
+        rng = np.random.default_rng(0)
+        image = rng.random((1, len(contract.CHANNELS), *self.size), dtype=np.float32)
+        feeds = {contract.INPUT_IMAGE: image,
+                 contract.INPUT_MODALITIES: np.ones(len(contract.MODALITIES), dtype=np.float32)}
+        outputs = [contract.OUTPUT_LOGITS, contract.OUTPUT_LABELS]
+        try:
+            got = self._session.run(outputs, feeds)
+            cpu = ort.InferenceSession(str(self.path), so, providers=["CPUExecutionProvider"])
+            ref = cpu.run(outputs, feeds)
+            del cpu
+        except Exception as exc:  # onnxruntime's own exception types
+            raise ModelError(one_line(f"model {self.path.name}: the OpenVINO parity run failed:"
+                                      f" {type(exc).__name__}: {exc}")) from None
+        diff = np.abs(got[0] - ref[0])
+        within = bool(np.all(diff <= contract.PARITY_ATOL + contract.PARITY_RTOL * np.abs(ref[0])))
+        agreement = float(np.mean(got[1] == ref[1]))
+        self.openvino_parity = {"max_abs_logit_diff": float(diff.max()), "label_agreement": agreement}
+        if within and agreement >= contract.PARITY_MIN_AGREEMENT:
+            log.info("OpenVINO agrees with the CPU provider on %s: max |dlogit| %.2g, labels %.3f %% equal",
+                     self.path.name, diff.max(), 100 * agreement)
+            return
+        why = (f"OpenVINO's results on {self.path.name} differ from ONNX Runtime CPU's on a seeded frame"
+               f" (max |dlogit| {diff.max():.3g}, {100 * agreement:.2f} % of labels equal; parity needs"
+               f" |dlogit| <= {contract.PARITY_ATOL:g} + {contract.PARITY_RTOL:g}*|logit| and"
+               f" >= {100 * contract.PARITY_MIN_AGREEMENT:g} %)")
+        if device != "auto":
+            raise ProviderError(f"device 'openvino' refused: {why}; use device='cpu'")
+        log.warning("%s; running on the CPU provider", why)
+        self._session = ort.InferenceSession(str(self.path), so, providers=["CPUExecutionProvider"])
 
     def _check_provider_created(self, device: str) -> None:
         """ONNX Runtime drops a provider it cannot create (a failed CUDA or TensorRT load, an

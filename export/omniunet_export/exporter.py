@@ -38,11 +38,11 @@ from .wrapper import SegmentationGraph, reference_postprocess
 
 log = logging.getLogger(__name__)
 
-#: Verification passes when every logit is within ATOL + RTOL * |reference| ...
-VERIFY_ATOL = 1e-3
-VERIFY_RTOL = 1e-3
-#: ... and at least this fraction of labels equals PyTorch's.
-VERIFY_MIN_AGREEMENT = 0.999
+#: Verification passes when every logit is within ATOL + RTOL * |reference| and at least
+#: MIN_AGREEMENT of the labels equal PyTorch's (the contract's parity rule).
+VERIFY_ATOL = contract.PARITY_ATOL
+VERIFY_RTOL = contract.PARITY_RTOL
+VERIFY_MIN_AGREEMENT = contract.PARITY_MIN_AGREEMENT
 UNTRAINED_SEED = 0
 
 

@@ -42,7 +42,7 @@ def test_points_of_a_peer_record_and_weight_set_rows():
     ours = by[("ORT FP32", name)]
     assert ours.ms == rec.ours.mean_ms and ours.agreement == 1.0 and ours.weights == plot.UNTRAINED
     assert by[("torch eager", name)].ms == rec.baseline.stats.mean_ms
-    for p in rec.peers:
+    for p in (p for p in rec.peers if p.stats is not None):  # a skipped peer has nothing to draw
         pt = by[(f"{p.title} ({p.precision})", name)]
         assert (pt.ms, pt.agreement) == (p.stats.mean_ms, p.label_agreement)
     int8 = by[("ORT INT8 (weight-set run)", "a.json")]

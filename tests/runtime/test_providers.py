@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from omniunet_edge.errors import ProviderError
@@ -140,25 +141,71 @@ def test_a_provider_onnxruntime_drops_is_refused(small_onnx, monkeypatch, caplog
 
 @pytest.mark.skipif("OpenVINOExecutionProvider" not in __import__("onnxruntime").get_available_providers(),
                     reason="this onnxruntime has no OpenVINO provider (the onnxruntime-openvino wheel has)")
-def test_openvino_device_gives_the_cpu_providers_maps(small_onnx, tmp_path):
-    """Where the onnxruntime-openvino wheel is installed: device="openvino" runs every node on
-    OpenVINO at FP32, and its labels are the CPU provider's."""
+def test_openvino_device_gives_the_cpu_providers_maps_or_is_refused(small_onnx, tmp_path):
+    """Where the onnxruntime-openvino wheel is installed: device="openvino" either passes the
+    parity check and gives the CPU provider's labels, or is refused saying why, and auto then
+    runs on the CPU provider. (onnxruntime-openvino 1.24.1 on the development Xeon: refused on
+    this rule-weight model, max |dlogit| ~0.4; 100 % on the 720x900 exports.)"""
     import numpy as np
 
     from omniunet_edge.providers import OPENVINO, OpenVINOConfig
-    from omniunet_edge.sample import synthetic_scene
+    from omniunet_edge.sample import rig_for_model, synthetic_scene
     from omniunet_edge.segmenter import Segmenter
-    from omniunet_edge.sample import rig_for_model
 
     rig = rig_for_model(small_onnx)
+    cfg = OpenVINOConfig(cache_dir=tmp_path)
+    try:
+        ov = Segmenter(small_onnx, device="openvino", calibration=rig, openvino=cfg)
+    except ProviderError as exc:
+        assert str(exc).startswith(f"device 'openvino' refused: OpenVINO's results on {small_onnx.name} differ from"
+                                   " ONNX Runtime CPU's on a seeded frame (max |dlogit| ")
+        assert Segmenter(small_onnx, device="auto", calibration=rig, openvino=cfg).session.providers[0] == CPU
+        return
+    assert ov.session.providers[0] == OPENVINO and ov.session.openvino_parity["label_agreement"] >= 0.999
     cpu = Segmenter(small_onnx, device="cpu", calibration=rig)
-    ov = Segmenter(small_onnx, device="openvino", calibration=rig, openvino=OpenVINOConfig(cache_dir=tmp_path))
-    assert ov.session.providers[0] == OPENVINO
     for seed in range(3):
         s = synthetic_scene(rig, seed=seed)
         a, b = cpu.segment(s.rgb, s.depth, s.thermal), ov.segment(s.rgb, s.depth, s.thermal)
-        assert np.array_equal(a.labels, b.labels)
-        assert np.allclose(a.confidence, b.confidence, atol=1e-4)
+        assert np.mean(a.labels == b.labels) >= 0.999
+
+
+def _session_of(path):
+    import onnxruntime as ort
+
+    return ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+
+
+def test_openvino_parity_check_refuses_another_network(small_onnx, small_config, tmp_path, caplog):
+    """The parity check itself, on the CPU build: a session standing in for OpenVINO that
+    computes the same graph passes and is recorded; one that computes other weights is
+    refused for an explicit device, and under auto replaced by the CPU provider's."""
+    import onnxruntime as ort
+
+    from omniunet_edge.session import ModelSession
+    from omniunet_export.exporter import export_onnx
+    from omniunet_export.weights import weight_set
+
+    other = export_onnx(weight_set("kaiming", small_config, 0), tmp_path / "other.onnx", height=72, width=104,
+                        verify=False)
+    s = ModelSession(small_onnx, "cpu")
+    so = ort.SessionOptions()
+    s._session = _session_of(small_onnx)
+    s._check_openvino_parity("openvino", so)
+    assert s.openvino_parity["max_abs_logit_diff"] == 0.0 and s.openvino_parity["label_agreement"] == 1.0
+    s._session = _session_of(other)
+    with pytest.raises(ProviderError) as err:
+        s._check_openvino_parity("openvino", so)
+    msg = str(err.value)
+    assert msg.startswith(f"device 'openvino' refused: OpenVINO's results on {small_onnx.name} differ from ONNX"
+                          " Runtime CPU's on a seeded frame (max |dlogit| ") and msg.endswith("; use device='cpu'")
+    assert "parity needs |dlogit| <= 0.001 + 0.001*|logit| and >= 99.9 %" in msg
+    s._session = _session_of(other)
+    s._check_openvino_parity("auto", so)
+    assert "running on the CPU provider" in caplog.text
+    image = np.random.default_rng(1).random((1, 5, 72, 104), dtype=np.float32)
+    labels, _ = s.run(image, np.ones(3, np.float32))
+    ref = _session_of(small_onnx).run(["labels"], {"image": image, "modalities": np.ones(3, np.float32)})[0]
+    assert np.array_equal(labels, ref)  # the model's own network again, not the other one
 
 
 _DENORMAL_PROBE = """
