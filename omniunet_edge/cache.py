@@ -93,7 +93,7 @@ def ensure_untrained_model(height: int = DEFAULT_HEIGHT, width: int = DEFAULT_WI
     except ImportError as exc:
         raise ModelError(
             f"no --model given and no cached untrained model at {path}; making one needs the export"
-            f" extra: pip install 'omniunet-edge[export]' ({exc})"
+            f" extra: pip install '.[export]' in the omniunet-edge checkout ({exc})"
         ) from None
     log.warning("no --model: exporting the UNTRAINED published architecture to %s (once; ~1 min)", path)
     warn_if_large()

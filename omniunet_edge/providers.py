@@ -32,7 +32,7 @@ DEVICES = {"tensorrt": TENSORRT, "cuda": CUDA, "openvino": OPENVINO, "cpu": CPU}
 DEVICE_CHOICES = ("auto", *DEVICES)
 AUTO_ORDER = (TENSORRT, CUDA, OPENVINO, CPU)
 #: Where a device's provider comes from, for the refusal where it is missing.
-_PROVIDER_SOURCE = {
+PROVIDER_SOURCE = {
     OPENVINO: "install onnxruntime-openvino in place of onnxruntime (x86 Linux or Windows)",
     TENSORRT: "install the onnxruntime-gpu build with TensorRT (JetPack's wheel on a Jetson)",
     CUDA: "install the onnxruntime-gpu build (JetPack's wheel on a Jetson)",
@@ -104,7 +104,7 @@ def resolve_providers(device: str, available: Sequence[str]) -> list[str]:
         raise ProviderError(
             f"device {device!r} needs {wanted}, which this onnxruntime build does not have;"
             f" available: {', '.join(available) or 'none'}"
-            + (f" ({_PROVIDER_SOURCE[wanted]})" if wanted in _PROVIDER_SOURCE else "")
+            + (f" ({PROVIDER_SOURCE[wanted]})" if wanted in PROVIDER_SOURCE else "")
         )
     below = AUTO_ORDER[AUTO_ORDER.index(wanted):]
     return [p for p in below if p in available or p == CPU]

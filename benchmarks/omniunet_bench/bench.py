@@ -20,7 +20,7 @@ import datetime as dt
 import platform
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -54,7 +54,8 @@ class Options:
     model: Path
     checkpoint: Path | None = None
     extra_modality: str | None = None
-    precision: str = "fp32"
+    #: The precision measured; None: the model's own (its metadata).
+    precision: str | None = "fp32"
     iterations: int = 20
     warmup: int = 3
     baseline: str | None = None
@@ -117,10 +118,12 @@ def run_benchmark(profile: Profile, host: Host, opts: Options, argv: Sequence[st
     """Measure and return the record. Raises :class:`BenchError` for a bad request."""
     on_own_hardware = check_host(profile, host, opts.allow_mismatch)
     info = _model_info(opts.model)
+    if opts.precision is None:  # the model's own
+        opts = replace(opts, precision=info.precision)
     if info.precision != opts.precision:
         raise BenchError(
-            f"--precision {opts.precision}: {opts.model.name} is a {info.precision} model; export one at"
-            f" {opts.precision} first (this model offers {info.precision} only)"
+            f"--precision {opts.precision}: {opts.model.name} is an {info.precision} model (it offers"
+            f" {info.precision} only); leave --precision out, or export the model at {opts.precision}"
         )
     rig = pipeline_rig(opts, (info.height, info.width)) if opts.pipeline else None
     mode = measure_cpu_mode() if profile.kind == "cpu" else profile.mode(opts.mode)

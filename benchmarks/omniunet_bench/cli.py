@@ -28,7 +28,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--extra-modality", choices=("depth", "thermal"), help="for a max_channels=4 checkpoint")
     p.add_argument("--height", type=int, default=DEFAULT_HEIGHT)
     p.add_argument("--width", type=int, default=DEFAULT_WIDTH)
-    p.add_argument("--precision", choices=PRECISIONS, default="fp32")
+    p.add_argument("--precision", choices=PRECISIONS,
+                   help="precision the model must have (default: the model's own, from its metadata)")
     p.add_argument("--iterations", type=int, default=20)
     p.add_argument("--warmup", type=int, default=3)
     p.add_argument("--baseline", choices=("torch",), help="run the exact PyTorch model eager, interleaved")
@@ -88,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         from .bench import Options, format_table, run_benchmark, write_record
     except ImportError as exc:
-        print(f"omniunet-bench: needs the bench extra (pip install 'omniunet-edge[bench]'): {exc}", file=sys.stderr)
+        print(f"omniunet-bench: needs the bench extra (pip install '.[bench]' in the omniunet-edge checkout): {exc}", file=sys.stderr)
         return 1
     try:
         host = detect_host()
@@ -104,7 +105,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             model = resolve_model(args)
         except ImportError as exc:
-            raise BenchError(f"exporting a model needs the export extra (pip install 'omniunet-edge[export]'),"
+            raise BenchError(f"exporting a model needs the export extra (pip install '.[export]' in the omniunet-edge checkout),"
                              f" or pass --model FILE.onnx: {exc}") from None
         opts = Options(model=model, checkpoint=args.checkpoint, extra_modality=args.extra_modality,
                        precision=args.precision, iterations=args.iterations, warmup=args.warmup,

@@ -8,7 +8,7 @@ graph): a peer that is faster by computing in bf16 is shown with the labels it c
 :class:`~omniunet_edge.session.ModelSession` on ONNX Runtime's OpenVINO provider (FP32), which
 needs the ``onnxruntime-openvino`` wheel in place of ``onnxruntime``.
 
-OpenVINO is an optional dependency (``pip install 'omniunet-edge[peers]'``); where it is
+OpenVINO is an optional dependency (``pip install '.[peers]' in the omniunet-edge checkout``); where it is
 absent the peer is skipped with one line and the run goes on.
 """
 
@@ -40,14 +40,13 @@ def peer_status(name: str) -> PeerStatus:
     if name not in PEERS:
         return PeerStatus(name, False, f"unknown peer {name!r}; peers: {', '.join(PEERS)}")
     if PEERS[name][1] is None:
-        from omniunet_edge.providers import OPENVINO, available_providers
+        from omniunet_edge.providers import OPENVINO, PROVIDER_SOURCE, available_providers
 
         if OPENVINO not in available_providers():
-            return PeerStatus(name, False, f"this onnxruntime has no {OPENVINO} (install onnxruntime-openvino in"
-                                           " place of onnxruntime)")
+            return PeerStatus(name, False, f"this onnxruntime has no {OPENVINO} ({PROVIDER_SOURCE[OPENVINO]})")
         return PeerStatus(name, True)
     if importlib.util.find_spec("openvino") is None:
-        return PeerStatus(name, False, "OpenVINO is not installed (pip install 'omniunet-edge[peers]')")
+        return PeerStatus(name, False, "OpenVINO is not installed (pip install '.[peers]' in the omniunet-edge checkout)")
     return PeerStatus(name, True)
 
 

@@ -38,6 +38,8 @@ DEFAULT_OUT = ROOT / "speed_agreement.png"
 #: The weight set of a record of the project's own untrained weights. (The INT8 target line is
 #: the one the weight-set rows record; omniunet_export.precision owns it.)
 UNTRAINED = "untrained (project's own)"
+#: The baseline's variant: the reference network itself, so drawn at 100 % (not measured).
+TORCH = "torch eager (the reference: 100 %)"
 
 
 @dataclass(frozen=True)
@@ -135,12 +137,12 @@ def collect(records: list[tuple[str, BenchRecord]], rows: list[tuple[str, dict]]
         if agreement is not None:
             add(sha, Point(ws, f"ORT {r.model.precision.upper()}", r.ours.mean_ms, agreement, name, refused=refused))
         if r.baseline is not None:
-            add(sha, Point(ws, "torch eager", r.baseline.stats.mean_ms, 1.0, name))
+            add(sha, Point(ws, TORCH, r.baseline.stats.mean_ms, 1.0, name))
         if r.model.precision != "fp32":
             continue
         for p in r.peers:
             if p.stats is not None and p.label_agreement is not None:
-                add(sha, Point(ws, f"{p.title} ({p.precision})", p.stats.mean_ms, p.label_agreement, name))
+                add(sha, Point(ws, f"peer {p.name} ({p.precision})", p.stats.mean_ms, p.label_agreement, name))
     return host, points, target
 
 
@@ -155,7 +157,7 @@ def render(points: list[Point], host: str, target: float | None, out: Path) -> P
     variants = sorted({p.variant for p in points})
     sets = sorted({p.weights for p in points})
     colours = plt.get_cmap("tab10")
-    fig, ax = plt.subplots(figsize=(9, 6), dpi=120)
+    fig, ax = plt.subplots(figsize=(12, 6), dpi=120)
     for p in points:
         v, w = variants.index(p.variant), sets.index(p.weights)
         colour = colours(w % 10)
@@ -175,7 +177,7 @@ def render(points: list[Point], host: str, target: float | None, out: Path) -> P
     ax.set_ylabel("label agreement with ONNX Runtime FP32 (%)")
     ax.set_title(f"speed against agreement, {host}", fontsize=10)
     ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=7, loc="lower right")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out)
@@ -188,7 +190,7 @@ def update_plot(results: Path = ROOT / "results", out: Path = DEFAULT_OUT, host:
     try:
         import matplotlib  # noqa: F401
     except ImportError:
-        print("omniunet-bench: the speed/agreement plot needs matplotlib (pip install 'omniunet-edge[bench]');"
+        print("omniunet-bench: the speed/agreement plot needs matplotlib (pip install '.[bench]' in the omniunet-edge checkout);"
               " not drawn", file=sys.stderr)
         return None
     from .table import load_records

@@ -56,7 +56,7 @@ def main(argv: list[str] | None = None) -> int:
             model = args.model or small_model()
         except ImportError as exc:
             print("omniunet-soak: exporting its default model (the reduced architecture, untrained, 72x104) needs"
-                  f" the export extra (pip install 'omniunet-edge[export]'), or pass --model FILE.onnx: {exc}",
+                  f" the export extra (pip install '.[export]' in the omniunet-edge checkout), or pass --model FILE.onnx: {exc}",
                   file=sys.stderr)
             return 1
         cal = Calibration.load(args.calibration) if args.calibration else rig_for_model(model)

@@ -97,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         from .exporter import export_onnx
     except ImportError as exc:
-        print(f"omniunet-export: needs the export extra (pip install 'omniunet-edge[export]'): {exc}", file=sys.stderr)
+        print(f"omniunet-export: needs the export extra (pip install '.[export]' in the omniunet-edge checkout): {exc}", file=sys.stderr)
         return 1
     out = args.output or default_output(args)
     t0 = time.perf_counter()
@@ -132,7 +132,7 @@ def check_only(path: Path) -> int:
     try:
         from .tensorrt_check import check_tensorrt
     except ImportError as exc:
-        print(f"omniunet-export: needs the export extra (pip install 'omniunet-edge[export]'): {exc}", file=sys.stderr)
+        print(f"omniunet-export: needs the export extra (pip install '.[export]' in the omniunet-edge checkout): {exc}", file=sys.stderr)
         return 1
     try:
         report = check_tensorrt(path)

@@ -106,7 +106,7 @@ LOGGERS = ("omniunet_edge", "omniunet_export", "omniunet_bench")
 
 def add_device(p: argparse.ArgumentParser, default: str = "auto") -> None:
     p.add_argument("--device", default=default, choices=DEVICE_CHOICES,
-                   help="execution provider: auto = TensorRT, then CUDA, then CPU (default %(default)s)")
+                   help="execution provider: auto = TensorRT, then CUDA, then OpenVINO, then CPU (default %(default)s)")
 
 
 def add_calibration(p: argparse.ArgumentParser) -> None:

@@ -53,7 +53,7 @@ def _rosbags():
         from rosbags.rosbag2 import Reader, StoragePlugin, Writer
         from rosbags.typesys import Stores, get_typestore
     except ImportError:
-        raise InputError("reading ROS 2 bags needs the replay extra: pip install 'omniunet-edge[replay]'") from None
+        raise InputError("reading ROS 2 bags needs the replay extra: pip install '.[replay]' in the omniunet-edge checkout") from None
     return Reader, Writer, StoragePlugin, get_typestore(Stores.ROS2_HUMBLE)
 
 

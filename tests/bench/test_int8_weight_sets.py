@@ -57,3 +57,23 @@ def test_the_table_and_the_plot_read_them(run):
     assert target == rows[0]["target"]
     assert {p.variant for p in points} == {"ORT FP32 (weight-set run)", "ORT INT8 (weight-set run)",
                                           "ORT FP16 (weight-set run)"}
+
+
+def test_the_kept_int8_graph_in_the_harness(run, capsys):
+    """The README's harness line for a kept graph: the precision comes from the model's
+    metadata, the baseline loads the checkpoint it was exported from."""
+    from omniunet_bench import cli
+    from omniunet_bench.records import BenchRecord
+
+    _, keep, tmp = run
+    out = tmp / "record.json"
+    rc = cli.main(["--device", "cpu", "--model", str(keep / "outlier_int8.onnx"), "--checkpoint",
+                   str(keep / "outlier.pt"), "--baseline", "torch", "--iterations", "1", "--warmup", "0",
+                   "--settle", "0", "--json", str(out)])
+    assert rc == 0, capsys.readouterr().err
+    rec = BenchRecord.from_json(out.read_text())
+    assert rec.model.precision == "int8" and rec.baseline is not None
+    rc = cli.main(["--device", "cpu", "--model", str(keep / "outlier_int8.onnx"), "--precision", "fp32"])
+    assert rc == 1 and capsys.readouterr().err.strip().splitlines()[-1] == (
+        "omniunet-bench: --precision fp32: outlier_int8.onnx is an int8 model (it offers int8 only); leave"
+        " --precision out, or export the model at fp32")

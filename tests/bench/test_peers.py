@@ -20,7 +20,7 @@ def test_skip_path_is_one_line(small_onnx, monkeypatch, capsys, tmp_path):
                    "--warmup", "0", "--settle", "0", "--json", str(out)])
     err = capsys.readouterr()
     assert rc == 0
-    assert ("omniunet-bench: peer openvino skipped: OpenVINO is not installed (pip install 'omniunet-edge[peers]')"
+    assert ("omniunet-bench: peer openvino skipped: OpenVINO is not installed (pip install '.[peers]' in the omniunet-edge checkout)"
             in err.err.splitlines())
     rec = BenchRecord.from_json(out.read_text())
     assert rec.peers[0].skipped.startswith("OpenVINO is not installed") and rec.peers[0].stats is None
@@ -70,5 +70,5 @@ def test_runtime_openvino_peer_skips_without_the_provider(small_onnx, monkeypatc
                    "--warmup", "0", "--settle", "0", "--json", str(out)])
     assert rc == 0
     assert ("omniunet-bench: peer ort-openvino skipped: this onnxruntime has no OpenVINOExecutionProvider (install"
-            " onnxruntime-openvino in place of onnxruntime)") in capsys.readouterr().err.splitlines()
+            " onnxruntime-openvino in place of onnxruntime (x86 Linux or Windows))") in capsys.readouterr().err.splitlines()
     assert BenchRecord.from_json(out.read_text()).peers[0].stats is None

@@ -41,9 +41,9 @@ def test_points_of_a_peer_record_and_weight_set_rows():
     by = {(p.variant, p.source): p for p in points}
     ours = by[("ORT FP32", name)]
     assert ours.ms == rec.ours.mean_ms and ours.agreement == 1.0 and ours.weights == plot.UNTRAINED
-    assert by[("torch eager", name)].ms == rec.baseline.stats.mean_ms
+    assert by[(plot.TORCH, name)].ms == rec.baseline.stats.mean_ms
     for p in (p for p in rec.peers if p.stats is not None):  # a skipped peer has nothing to draw
-        pt = by[(f"{p.title} ({p.precision})", name)]
+        pt = by[(f"peer {p.name} ({p.precision})", name)]
         assert (pt.ms, pt.agreement) == (p.stats.mean_ms, p.label_agreement)
     int8 = by[("ORT INT8 (weight-set run)", "a.json")]
     assert int8.refused and int8.agreement == 0.9685 and int8.ms == 900.0 and int8.weights == "timm"
@@ -68,10 +68,10 @@ def test_an_int8_record_takes_its_rows_agreement_and_weight_set():
     assert [p.refused for p in points if p.source == "int8.json" and p.variant == "ORT INT8"] == [True]
     # Of two records of one file, the newer is drawn.
     _, points, _ = plot.collect([("2.json", rec), ("1.json", rec)], [("rows.json", r)], host=host)
-    assert {p.source for p in points if p.variant in ("ORT INT8", "torch eager")} == {"2.json"}
+    assert {p.source for p in points if p.variant in ("ORT INT8", plot.TORCH)} == {"2.json"}
     # Without a row for its file, an INT8 record has no agreement to draw: only its baseline is.
     _, points, _ = plot.collect([("int8.json", rec)], [], host=host)
-    assert [p.variant for p in points] == ["torch eager"]
+    assert [p.variant for p in points] == [plot.TORCH]
 
 
 def test_unknown_host_is_refused():
@@ -84,7 +84,7 @@ def test_render_writes_the_png(tmp_path):
     points = [plot.Point("timm", "ORT FP32", 1200.0, 1.0, "a"), plot.Point("timm", "ORT INT8", 900.0, 0.968, "a", True)]
     out = plot.render(points, XEON, 0.99, tmp_path / "p.png")
     img = cv2.imread(str(out))
-    assert img is not None and img.shape == (720, 1080, 3)
+    assert img is not None and img.shape == (720, 1440, 3)
 
 
 def test_update_plot_without_matplotlib_is_one_line(monkeypatch, capsys, tmp_path):
@@ -100,7 +100,7 @@ def test_update_plot_without_matplotlib_is_one_line(monkeypatch, capsys, tmp_pat
     monkeypatch.setattr(builtins, "__import__", no_matplotlib)
     assert plot.update_plot(RESULTS, tmp_path / "p.png") is None
     assert capsys.readouterr().err.strip().splitlines() == [
-        "omniunet-bench: the speed/agreement plot needs matplotlib (pip install 'omniunet-edge[bench]'); not drawn"]
+        "omniunet-bench: the speed/agreement plot needs matplotlib (pip install '.[bench]' in the omniunet-edge checkout); not drawn"]
     assert not (tmp_path / "p.png").exists()
 
 

@@ -91,7 +91,7 @@ def test_without_export_extra_says_what_to_install(tmp_path):
     env = {"OMNIUNET_CACHE": str(tmp_path), "PATH": "/usr/bin:/bin"}
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=tmp_path)
     assert proc.returncode == 1
-    assert "pip install 'omniunet-edge[export]'" in proc.stderr
+    assert "pip install '.[export]' in the omniunet-edge checkout" in proc.stderr
 
 
 def test_figure_side_by_side(small_onnx, cal_file, tmp_path, capsys):

@@ -52,4 +52,4 @@ def test_a_command_that_needs_an_extra_names_it(tmp_path, script, args, extra):
     proc = run(script, *[a.format(tmp=tmp_path) for a in args], env_cache=tmp_path)
     lines = proc.stderr.strip().splitlines()
     assert proc.returncode == 1, proc.stderr
-    assert len(lines) == 1 and f"omniunet-edge[{extra}]" in lines[0] and lines[0].startswith(script + ":"), proc.stderr
+    assert len(lines) == 1 and f"pip install '.[{extra}]' in the omniunet-edge checkout" in lines[0] and lines[0].startswith(script + ":"), proc.stderr
