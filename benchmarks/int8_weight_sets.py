@@ -58,8 +58,7 @@ def host_name() -> str:
     """The host as the harness's records name it (:mod:`omniunet_bench.plot` matches on it)."""
     from omniunet_bench.host import detect_host
 
-    h = detect_host()
-    return h.jetson_model or h.gpu_name or h.cpu_model
+    return detect_host().name
 
 
 def stamp(fp32: Path, lowered: Path, precision: str = "int8") -> None:

@@ -20,6 +20,11 @@ class Host:
     clocks_locked: bool | None = None
     gpu_name: str | None = None
 
+    @property
+    def name(self) -> str:
+        """The host as records and tables name it: the Jetson, else the GPU, else the CPU."""
+        return self.jetson_model or self.gpu_name or self.cpu_model
+
     def describe(self) -> str:
         parts = [self.jetson_model or self.gpu_name or "no GPU", f"CPU {self.cpu_model} ({self.cpu_count} cores)"]
         if self.power_mode:

@@ -26,12 +26,12 @@ is against ours in its run, so peers are drawn only beside an FP32 graph of ours
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from dataclasses import dataclass
 from pathlib import Path
 
 from .records import BenchRecord
+from .table import graph_index, load_records, load_weight_set_rows
 
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_OUT = ROOT / "speed_agreement.png"
@@ -52,50 +52,12 @@ class Point:
     refused: bool = False
 
 
-def load_weight_set_rows(results: Path) -> list[tuple[str, dict]]:
-    """``(file name, row)`` of every row of ``results/int8/*.json``."""
-    rows = []
-    for p in sorted((results / "int8").glob("*.json")):
-        data = json.loads(p.read_text())
-        rows += [(p.name, r) for r in (data if isinstance(data, list) else [data])]
-    return rows
-
-
-@dataclass(frozen=True)
-class Graph:
-    """What the weight-set rows say of one graph file (by SHA-256)."""
-
-    weights: str
-    precision: str
-    agreement: float
-    met: bool
-
-
-def graph_index(rows: list[tuple[str, dict]]) -> dict[str, Graph]:
-    """SHA-256 -> :class:`Graph` of every graph the rows made (later rows win)."""
-    out: dict[str, Graph] = {}
-    for _, row in sorted(rows, key=lambda nr: nr[0]):
-        sha = row.get("sha256") or {}
-        if "fp32" in sha:
-            out[sha["fp32"]] = Graph(row["set"], "fp32", 1.0, True)
-        if "int8" in sha and row.get("agreement"):
-            out[sha["int8"]] = Graph(row["set"], "int8", row["agreement"]["mean"], row["met"])
-        fp16 = row.get("fp16")
-        if fp16:
-            out[fp16["sha256"]] = Graph(row["set"], "fp16", fp16["agreement"]["mean"], fp16["met"])
-    return out
-
-
-def _host_of(r: BenchRecord) -> str:
-    return r.host.jetson_model or r.host.gpu_name or r.host.cpu_model
-
-
 def collect(records: list[tuple[str, BenchRecord]], rows: list[tuple[str, dict]],
             host: str | None = None) -> tuple[str, list[Point], float | None]:
     """The host drawn, its points, and the INT8 target the rows were measured against."""
-    hosts = [_host_of(r) for _, r in records] + [row.get("host", "") for _, row in rows]
+    hosts = [r.host.name for _, r in records] + [row.get("host", "") for _, row in rows]
     if host is None:
-        newest = max([(name, _host_of(r)) for name, r in records] + [(n, row.get("host", "")) for n, row in rows],
+        newest = max([(name, r.host.name) for name, r in records] + [(n, row.get("host", "")) for n, row in rows],
                      default=("", ""))
         host = newest[1]
     else:
@@ -128,7 +90,7 @@ def collect(records: list[tuple[str, BenchRecord]], rows: list[tuple[str, dict]]
             points.append(point)
 
     for name, r in sorted(records, key=lambda nr: nr[0], reverse=True):  # file names start with their UTC time
-        if _host_of(r) != host:
+        if r.host.name != host:
             continue
         sha = r.model.sha256
         g = graphs.get(sha)
@@ -193,8 +155,6 @@ def update_plot(results: Path = ROOT / "results", out: Path = DEFAULT_OUT, host:
         print("omniunet-bench: the speed/agreement plot needs matplotlib (pip install '.[bench]' in the omniunet-edge checkout);"
               " not drawn", file=sys.stderr)
         return None
-    from .table import load_records
-
     host, points, target = collect(load_records(results), load_weight_set_rows(results), host)
     return render(points, host, target, out)
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 from .rate import RateRecord
@@ -40,7 +41,7 @@ def render(records: list[tuple[str, BenchRecord]]) -> str:
     lines = [head, "|---" * (head.count("|") - 1) + "|"]
     for name, r in records:
         prof, model, ratios = r.profile, r.model, r.ratios
-        host = r.host.jetson_model or r.host.gpu_name or r.host.cpu_model
+        host = r.host.name
         where = prof.name + ("" if r.on_profile_hardware else " (mismatch)") + f" ({host})"
         baseline_ms = r.baseline.stats.mean_ms if r.baseline is not None else None
         projection_ms = r.projection.lower_bound_ms if isinstance(r.projection, Roofline) else None
@@ -75,9 +76,8 @@ def render_rate(records: list[tuple[str, RateRecord]]) -> str:
             " | max ms | jitter std ms | CPU % | peak RSS MB |")
     lines = [head, "|---" * (head.count("|") - 1) + "|"]
     for name, r in records:
-        host = r.host.jetson_model or r.host.gpu_name or r.host.cpu_model
         lines.append(
-            f"| {name} | {host} | {r.size[0]}x{r.size[1]} {r.precision} | {r.path.split(' ')[0]}"
+            f"| {name} | {r.host.name} | {r.size[0]}x{r.size[1]} {r.precision} | {r.path.split(' ')[0]}"
             f" ({r.providers[0].replace('ExecutionProvider', '')}) | {r.rate_hz:g} | {r.achieved_hz:.2f}"
             f" | {r.offered} | {r.missed} | {r.late} | {_fmt(r.latency_p50_ms, '.0f')} | {_fmt(r.latency_p99_ms, '.0f')}"
             f" | {_fmt(r.latency_max_ms, '.0f')} | {_fmt(r.jitter_std_ms, '.0f')} | {r.cpu_percent:.0f}"
@@ -112,8 +112,6 @@ def render_int8(rows: list[tuple[str, dict]]) -> str:
 def render_weight_set_runs(records: list[tuple[str, BenchRecord]], rows: list[tuple[str, dict]]) -> str:
     """The harness records of the weight sets' graphs (matched by SHA-256): ours against torch
     eager in the same run, with the graph's label agreement from its row."""
-    from .plot import graph_index
-
     graphs = graph_index(rows)
     head = ("| record | weights | precision | label agreement with FP32 | gate | torch eager mean ms | ours mean ms"
             " | ours/eager |")
@@ -127,6 +125,40 @@ def render_weight_set_runs(records: list[tuple[str, BenchRecord]], rows: list[tu
                      f" | {r.baseline.stats.mean_ms:.1f} | {r.ours.mean_ms:.1f}"
                      f" | {_fmt(r.ratios.get(Ratio.OURS_OVER_BASELINE), '.3f')} |")
     return "\n".join(lines)
+
+
+def load_weight_set_rows(results: Path) -> list[tuple[str, dict]]:
+    """``(file name, row)`` of every row of ``results/int8/*.json`` (``benchmarks/int8_weight_sets.py``)."""
+    rows = []
+    for p in sorted((results / "int8").glob("*.json")):
+        data = json.loads(p.read_text())
+        rows += [(p.name, r) for r in (data if isinstance(data, list) else [data])]
+    return rows
+
+
+@dataclass(frozen=True)
+class Graph:
+    """What the weight-set rows say of one graph file (by SHA-256)."""
+
+    weights: str
+    precision: str
+    agreement: float
+    met: bool
+
+
+def graph_index(rows: list[tuple[str, dict]]) -> dict[str, Graph]:
+    """SHA-256 -> :class:`Graph` of every graph the rows made (later rows win)."""
+    out: dict[str, Graph] = {}
+    for _, row in sorted(rows, key=lambda nr: nr[0]):
+        sha = row.get("sha256") or {}
+        if "fp32" in sha:
+            out[sha["fp32"]] = Graph(row["set"], "fp32", 1.0, True)
+        if "int8" in sha and row.get("agreement"):
+            out[sha["int8"]] = Graph(row["set"], "int8", row["agreement"]["mean"], row["met"])
+        fp16 = row.get("fp16")
+        if fp16:
+            out[fp16["sha256"]] = Graph(row["set"], "fp16", fp16["agreement"]["mean"], fp16["met"])
+    return out
 
 
 def load_rate_records(results: Path) -> list[tuple[str, RateRecord]]:
@@ -147,24 +179,21 @@ def update_readme(readme: Path = ROOT / "README.md", results: Path = ROOT / "res
     text = readme.read_text()
     if BEGIN not in text or END not in text:
         raise SystemExit(f"{readme} lacks the table markers")
-    table = render(load_records(results))
+    records, rows = load_records(results), load_weight_set_rows(results)
+    table = render(records)
     text = _replace(text, BEGIN, END, table)
     if PEERS_BEGIN in text and PEERS_END in text:
-        text = _replace(text, PEERS_BEGIN, PEERS_END, render_peers(load_records(results)))
+        text = _replace(text, PEERS_BEGIN, PEERS_END, render_peers(records))
     if RATE_BEGIN in text and RATE_END in text:
         rate = render_rate(load_rate_records(results))
         text = _replace(text, RATE_BEGIN, RATE_END, rate)
         table += "\n\n" + rate
     if INT8_BEGIN in text and INT8_END in text:
-        from .plot import load_weight_set_rows
-
-        int8 = render_int8(load_weight_set_rows(results))
+        int8 = render_int8(rows)
         text = _replace(text, INT8_BEGIN, INT8_END, int8)
         table += "\n\n" + int8
     if SETS_BEGIN in text and SETS_END in text:
-        from .plot import load_weight_set_rows
-
-        runs = render_weight_set_runs(load_records(results), load_weight_set_rows(results))
+        runs = render_weight_set_runs(records, rows)
         text = _replace(text, SETS_BEGIN, SETS_END, runs)
         table += "\n\n" + runs
     readme.write_text(text)

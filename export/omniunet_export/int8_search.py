@@ -156,15 +156,10 @@ class Int8Options:
             raise ExportError(f"INT8 search ranking must be one of {', '.join(RANKINGS)}, got {self.ranking!r}")
 
 
-@dataclass(frozen=True)
-class Trial:
-    """One candidate the search measured: ``fp32`` nodes kept in FP32, the rest quantised;
-    ``simulated`` on the switchable graph, else on a real ``quantize_static`` graph."""
+class PerFrame:
+    """Label agreement per held-out frame (``per_frame``), its mean and its worst."""
 
-    method: str
-    fp32: tuple[str, ...]
     per_frame: tuple[float, ...]
-    simulated: bool = False
 
     @property
     def mean(self) -> float:
@@ -173,6 +168,17 @@ class Trial:
     @property
     def worst(self) -> float:
         return float(np.min(self.per_frame))
+
+
+@dataclass(frozen=True)
+class Trial(PerFrame):
+    """One candidate the search measured: ``fp32`` nodes kept in FP32, the rest quantised;
+    ``simulated`` on the switchable graph, else on a real ``quantize_static`` graph."""
+
+    method: str
+    fp32: tuple[str, ...]
+    per_frame: tuple[float, ...]
+    simulated: bool = False
 
 
 @dataclass

@@ -34,6 +34,7 @@ from .int8_search import (
     INT8_OPS,
     Int8Options,
     Int8Report,
+    PerFrame,
     calibrate,
     head_and_logits_nodes,
     search_int8,
@@ -103,18 +104,10 @@ def labelled_frames(seg, directory: Path, limit: int | None = None) -> list[Fram
 
 
 @dataclass(frozen=True)
-class Agreement:
+class Agreement(PerFrame):
     per_frame: tuple[float, ...]
     #: What the INT8 lowering did (method, search, kept nodes, latencies); None for FP16.
     int8: Int8Report | None = field(default=None, compare=False)
-
-    @property
-    def mean(self) -> float:
-        return float(np.mean(self.per_frame))
-
-    @property
-    def worst(self) -> float:
-        return float(np.min(self.per_frame))
 
 
 def label_agreement(reference: Path, candidate: Path, frames: Sequence[Frame]) -> Agreement:

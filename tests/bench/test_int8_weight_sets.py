@@ -49,7 +49,7 @@ def test_rows_and_kept_graphs(run):
 
 def test_the_table_and_the_plot_read_them(run):
     rows, _, tmp = run
-    loaded = plot.load_weight_set_rows(tmp)
+    loaded = table.load_weight_set_rows(tmp)
     assert [r for _, r in loaded] == rows
     line = table.render_int8(loaded).splitlines()[2]
     assert line.startswith(f"| rows.json | {rows[0]['host']} | outlier (small) | 72x104 | ")

@@ -107,7 +107,7 @@ def test_update_plot_without_matplotlib_is_one_line(monkeypatch, capsys, tmp_pat
 def test_int8_table_rows(tmp_path):
     (tmp_path / "int8").mkdir()
     (tmp_path / "int8" / "x.json").write_text(json.dumps([row("timm", met=False), row("outlier", met=True)]))
-    rows = plot.load_weight_set_rows(tmp_path)
+    rows = table.load_weight_set_rows(tmp_path)
     text = table.render_int8(rows)
     lines = text.splitlines()
     assert len(lines) == 4
@@ -119,7 +119,7 @@ def test_int8_table_rows(tmp_path):
 def test_readme_int8_table_is_current():
     readme = (RESULTS.parent / "README.md").read_text()
     between = readme[readme.index(table.INT8_BEGIN) + len(table.INT8_BEGIN) + 1: readme.index(table.INT8_END)]
-    assert between == table.render_int8(plot.load_weight_set_rows(RESULTS)) + "\n"
+    assert between == table.render_int8(table.load_weight_set_rows(RESULTS)) + "\n"
 
 
 def test_weight_set_runs_in_the_harness():
@@ -138,4 +138,4 @@ def test_readme_weight_set_runs_table_is_current():
     readme = (RESULTS.parent / "README.md").read_text()
     between = readme[readme.index(table.SETS_BEGIN) + len(table.SETS_BEGIN) + 1: readme.index(table.SETS_END)]
     assert between == table.render_weight_set_runs(table.load_records(RESULTS),
-                                                   plot.load_weight_set_rows(RESULTS)) + "\n"
+                                                   table.load_weight_set_rows(RESULTS)) + "\n"
