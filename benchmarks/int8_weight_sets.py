@@ -2,10 +2,13 @@
 
     .venv/bin/python benchmarks/int8_weight_sets.py [--height 720 --width 900] [--sets timm,kaiming,outlier]
         [--seed 0] [--small] [--target 0.99] [--calibration auto] [--no-search] [--budget S] [--runs 5]
-        [--json OUT.json] [--keep DIR]        (default OUT: benchmarks/results/int8/STAMP_weight_sets_HxW.json)
+        [--checkpoint NAME=PATH ...] [--json OUT.json] [--keep DIR]
+        (default OUT: benchmarks/results/int8/STAMP_weight_sets_HxW.json)
 
 For each weight set of :mod:`omniunet_export.weights` (the published architecture; ``--small``:
-the reduced test one, at the small rig's 72x104 unless a size is given) it writes the checkpoint
+the reduced test one, at the small rig's 72x104 unless a size is given), and for each
+``--checkpoint NAME=PATH`` (weights from a file, e.g. ``benchmarks/train_synthetic.py``'s;
+``--sets ''`` for those alone) it writes the checkpoint
 the way a training script does (wrapped under ``state_dict``, keys ``module.``-prefixed), exports
 and verifies the FP32 graph as ``omniunet-export`` does, then makes the INT8 graph exactly as
 ``omniunet-export --precision int8`` does (the gate's frames and target, the calibration choice
@@ -84,7 +87,13 @@ def run_set(name: str, args, cfg, work: Path) -> dict[str, object]:
     )
 
     t0 = time.perf_counter()
-    sd = weights.weight_set(name, cfg, args.seed)
+    source = args.checkpoints.get(name)
+    if source is None:
+        sd = weights.weight_set(name, cfg, args.seed)
+    else:
+        from omniunet_export.checkpoint import load_checkpoint
+
+        sd = load_checkpoint(source).model.state_dict()  # checked as the export checks it
     ckpt = work / f"{name}.pt"
     torch.save({"state_dict": {f"module.{k}": v for k, v in sd.items()}}, ckpt)  # as a training script writes it
     del sd
@@ -123,7 +132,8 @@ def run_set(name: str, args, cfg, work: Path) -> dict[str, object]:
         fp16_row["ms_per_frame"] = lat.pop("fp16")
     final, full = report.final, report.full
     row = {
-        "set": name, "seed": args.seed, "architecture": "small" if args.small else "published",
+        "set": name, "seed": None if source else args.seed, "architecture": "small" if args.small else "published",
+        "checkpoint": {"path": str(source), "sha256": sha256_file(source)} if source else None,
         "size": [args.height, args.width], "target": target, "met": report.met,
         "refusal": None if report.met else report.refusal(),
         "method": report.method, "methods": report.methods, "skipped": report.skipped,
@@ -142,6 +152,7 @@ def run_set(name: str, args, cfg, work: Path) -> dict[str, object]:
         "peak_rss_mb": {"fp32_export": rss_fp32, "int8": rss_int8,
                         "calibration": report.calibration_peak_rss_mb},
         "ranking": report.ranking[:8],
+        "extended": report.to_dict()["extended"],
         "host": host_name(), "sha256": {"fp32": sha256_file(fp32), "int8": sha256_file(int8)},
         "fp16": fp16_row,
     }
@@ -183,6 +194,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--fp16", action=argparse.BooleanOptionalAction, default=True,
                    help="also lower to FP16, gate it and time it beside (default on)")
     p.add_argument("--runs", type=int, default=5, help="interleaved latency runs per graph (default %(default)s)")
+    p.add_argument("--checkpoint", action="append", default=[], metavar="NAME=PATH",
+                   help="also a set NAME of the weights in the checkpoint PATH (e.g. benchmarks/train_synthetic.py's);"
+                        " repeatable")
     p.add_argument("--keep", type=Path, metavar="DIR", help="keep the checkpoints and graphs in DIR")
     p.add_argument("--json", type=Path, help="write the rows here (default: benchmarks/results/int8/STAMP_weight_sets_HxW.json)")
     args = p.parse_args(argv)
@@ -190,6 +204,17 @@ def main(argv: list[str] | None = None) -> int:
     unknown = [s for s in sets if s not in WEIGHT_SETS]
     if unknown:
         p.error(f"unknown weight set(s) {', '.join(unknown)}; known: {', '.join(WEIGHT_SETS)}")
+    args.checkpoints = {}
+    for spec in args.checkpoint:
+        name, sep, path = spec.partition("=")
+        if not sep or not name or not path:
+            p.error(f"--checkpoint: NAME=PATH, not {spec!r}")
+        if name in WEIGHT_SETS or name in args.checkpoints:
+            p.error(f"--checkpoint: the name {name!r} is taken")
+        if not Path(path).is_file():
+            p.error(f"--checkpoint: no such file {path}")
+        args.checkpoints[name] = Path(path)
+    sets += list(args.checkpoints)
     small = (72, 104)
     args.height = args.height or (small[0] if args.small else 720)
     args.width = args.width or (small[1] if args.small else 900)

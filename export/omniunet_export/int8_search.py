@@ -52,6 +52,13 @@ Everything goes through ``onnxruntime.quantization`` (1.32):
    :data:`MAX_KEPT_FRACTION` of the quantisable nodes may stay FP32, and the method choice and
    search stop when their time budget (:data:`SEARCH_BUDGET_S` from the end of the first
    calibration) is spent.
+3b. **Extended.** Where the fully quantised graph already meets the target, the ops between
+   its MatMuls and convolutions (:data:`EXTENDED_OPS`: Add, Mul, Transpose, Reshape, Concat,
+   Split, Gather, GatherND, Slice) are quantised too, from ranges calibrated for them by the
+   chosen method; that graph is kept when it meets the target as well and runs faster than
+   the plain one (interleaved, one process). On weights trained on synthetic scenes
+   (``benchmarks/train_synthetic.py``) at 720x900 it ran 606 ms a frame against 736 ms, at the
+   same 99.98 % agreement. Not with symmetric (TensorRT) activations, nor after a search.
 4. **Cost.** The latency of the FP32, fully quantised and final graphs (median of
    :data:`LATENCY_RUNS` interleaved runs, two graphs at a time, one process) and what each
    kept group costs: the
@@ -90,6 +97,11 @@ log = logging.getLogger(__name__)
 
 #: Op types INT8 covers; everything else stays FP32.
 INT8_OPS = ["MatMul", "Gemm", "Conv", "ConvTranspose"]
+#: Ops the extended graph quantises besides :data:`INT8_OPS` (step 3b): the elementwise and
+#: data-movement ops between the quantised MatMuls, whose Q/DQ pairs the plain graph spends
+#: its time on. Not Softmax: ONNX Runtime's QLinearSoftmax took 79 ms a frame where the float
+#: one took 50 (weights trained on synthetic scenes, 720x900, profiled).
+EXTENDED_OPS = ("Add", "Mul", "Transpose", "Reshape", "Concat", "Split", "Gather", "GatherND", "Slice")
 #: Calibration methods, cheapest first (the order ``auto`` tries them in).
 METHODS = ("minmax", "percentile", "entropy")
 CALIBRATIONS = (*METHODS, "auto")
@@ -146,6 +158,9 @@ class Int8Options:
     budget_s: float | None = None
     #: Measure latencies (FP32, full, final, per kept group).
     measure_latency: bool = True
+    #: Where full quantisation meets the target, also try :data:`EXTENDED_OPS` quantised and
+    #: keep that graph when it meets the target too and runs faster (step 3b).
+    extend: bool = True
 
     def __post_init__(self) -> None:
         if self.calibration not in CALIBRATIONS:
@@ -218,6 +233,12 @@ class Int8Report:
     calibration_s: dict[str, float] = field(default_factory=dict)
     calibration_peak_rss_mb: dict[str, float] = field(default_factory=dict)
     timings_s: dict[str, float] = field(default_factory=dict)
+    #: Step 3b: the extended graph's trial and ms a frame beside the plain one's, whether it
+    #: was kept, or why it was not tried (``extended_skipped``).
+    extended: Trial | None = None
+    extended_ms: dict[str, float] = field(default_factory=dict)
+    extended_kept: bool = False
+    extended_skipped: str = ""
 
     @property
     def met(self) -> bool:
@@ -293,6 +314,11 @@ class Int8Report:
                      f" {len(g.fp32)} nodes); agreement {100 * f.mean:.2f} % -> {100 * g.mean:.2f} %")
         else:
             text += f"; fully quantised, agreement {100 * g.mean:.2f} %"
+        if self.extended is not None:
+            text += (f"; {'extended' if self.extended_kept else 'not extended'} (Add, Transpose and the other ops"
+                     f" between them quantised too: agreement {100 * self.extended.mean:.2f} %"
+                     + (", ms/frame " + ", ".join(f"{k} {v:.1f}" for k, v in self.extended_ms.items())
+                        if self.extended_ms else "") + ")")
         if self.latency_ms:
             text += "; ms/frame " + ", ".join(f"{k} {v:.1f}" for k, v in self.latency_ms.items())
         if self.group_cost_ms:
@@ -317,6 +343,8 @@ class Int8Report:
             "latency_ms": self.latency_ms, "group_cost_ms": self.group_cost_ms,
             "calibration_s": self.calibration_s, "calibration_peak_rss_mb": self.calibration_peak_rss_mb,
             "timings_s": self.timings_s,
+            "extended": {"trial": trial(self.extended), "ms": self.extended_ms, "kept": self.extended_kept,
+                         "skipped": self.extended_skipped or None, "ops": list(EXTENDED_OPS)},
         }
 
 
@@ -570,11 +598,12 @@ def _priority_ordered(cal, augmented: Path) -> None:
 
 
 def calibrate(fp32_path: Path, frames: Sequence[Frame], methods: Sequence[str], workdir: Path,
-              report: Int8Report | None = None) -> dict[str, Path]:
-    """Tensor ranges of every method in ``methods`` (min-max on every frame; percentile and
-    entropy from one histogram pass on the first :data:`HISTOGRAM_FRAMES`), each written as
-    an ONNX Runtime calibration cache; returns method -> cache path. Times and peak RSS go
-    into ``report``."""
+              report: Int8Report | None = None, op_types: Sequence[str] = tuple(INT8_OPS),
+              tag: str = "") -> dict[str, Path]:
+    """Tensor ranges of every method in ``methods`` for the tensors of ``op_types`` nodes
+    (min-max on every frame; percentile and entropy from one histogram pass on the first
+    :data:`HISTOGRAM_FRAMES`), each written as an ONNX Runtime calibration cache; returns
+    method -> cache path. Times and peak RSS go into ``report`` (names suffixed ``tag``)."""
     from onnxruntime.quantization.calibrate import (
         CalibrationMethod,
         TensorsData,
@@ -592,14 +621,14 @@ def calibrate(fp32_path: Path, frames: Sequence[Frame], methods: Sequence[str], 
         aug = workdir / f"augmented_{kind}.onnx"
         with contextlib.redirect_stdout(io.StringIO()):  # ORT prints progress lines
             if kind == "minmax":
-                cal = create_calibrator(fp32_path, INT8_OPS, augmented_model_path=str(aug),
+                cal = create_calibrator(fp32_path, list(op_types), augmented_model_path=str(aug),
                                         calibrate_method=CalibrationMethod.MinMax, extra_options={"symmetric": False})
                 _priority_ordered(cal, aug)
                 for f in frames:
                     cal.collect_data(_reader([f]))
                 results = {"minmax": cal.compute_data()}
             else:
-                cal = create_calibrator(fp32_path, INT8_OPS, augmented_model_path=str(aug),
+                cal = create_calibrator(fp32_path, list(op_types), augmented_model_path=str(aug),
                                         calibrate_method=CalibrationMethod.Entropy,
                                         extra_options={"num_bins": HISTOGRAM_BINS, "symmetric": False,
                                                        "num_quantized_bins": ENTROPY_QUANTIZED_BINS})
@@ -619,13 +648,13 @@ def calibrate(fp32_path: Path, frames: Sequence[Frame], methods: Sequence[str], 
         del cal
         aug.unlink(missing_ok=True)
         for m, data in results.items():
-            out[m] = workdir / f"calibration_{m}.json"
+            out[m] = workdir / f"calibration_{m}{tag}.json"
             save_tensors_data(data, out[m])
         if report is not None:
-            names = "+".join(results)
+            names = "+".join(results) + tag
             report.calibration_s[names] = time.perf_counter() - t0
             report.calibration_peak_rss_mb[names] = _peak_rss_mb() if exact_rss else float("nan")
-        log.info("int8: %s calibration on %d frames in %.1f s", "/".join(results),
+        log.info("int8: %s%s calibration on %d frames in %.1f s", "/".join(results), tag,
                  len(frames) if kind == "minmax" else min(len(frames), HISTOGRAM_FRAMES), time.perf_counter() - t0)
     return out
 
@@ -637,10 +666,12 @@ def _quiet_preprocessing(record: logging.LogRecord) -> bool:
 
 
 def quantize(fp32_path: Path, out_path: Path, method: str, cache: Path | None, exclude: Sequence[str] = (),
-             symmetric: bool = False, calibration: Sequence[Frame] | None = None) -> Path:
-    """Static QDQ of ``fp32_path`` from the cached ranges ``cache`` of ``method``, with the
-    head and ``exclude`` (node names) in FP32. SmoothQuant needs ``calibration`` frames
-    (it transforms the graph, so it cannot reuse a cache)."""
+             symmetric: bool = False, calibration: Sequence[Frame] | None = None,
+             op_types: Sequence[str] = tuple(INT8_OPS)) -> Path:
+    """Static QDQ of the ``op_types`` nodes of ``fp32_path`` from the cached ranges ``cache``
+    of ``method`` (calibrated for those op types), with the head and ``exclude`` (node names)
+    in FP32. SmoothQuant needs ``calibration`` frames (it transforms the graph, so it cannot
+    reuse a cache)."""
     from onnxruntime.quantization import QuantFormat, QuantType, quantize_static
 
     model = onnx.load(str(fp32_path), load_external_data=False)
@@ -657,7 +688,7 @@ def quantize(fp32_path: Path, out_path: Path, method: str, cache: Path | None, e
         quantize_static(
             str(fp32_path), str(out_path), reader,
             quant_format=QuantFormat.QDQ,
-            op_types_to_quantize=INT8_OPS,
+            op_types_to_quantize=list(op_types),
             per_channel=True,
             activation_type=QuantType.QInt8 if symmetric else QuantType.QUInt8,
             weight_type=QuantType.QInt8,
@@ -1033,6 +1064,10 @@ def search_int8(fp32_path: Path, out_path: Path, calibration: Sequence[Frame], h
             if found is not None and (found[0].mean >= target or found[0].mean > report.final.mean):
                 report.final, final_path = found
 
+        # 3b. Where the full graph holds, the ops between its MatMuls quantised too, if faster.
+        if report.met and not report.kept_nodes:
+            final_path = _extend(fp32_path, final_path, calibration, held, target, opts, report, work)
+
         # 4. Latency, and what keeping each group in FP32 costs.
         if opts.measure_latency and report.met:
             _measure_costs(fp32_path, graphs[report.method], final_path, report, held, caches, opts, budget, work)
@@ -1042,6 +1077,34 @@ def search_int8(fp32_path: Path, out_path: Path, calibration: Sequence[Frame], h
         return report
     finally:
         shutil.rmtree(work, ignore_errors=True)
+
+
+def _extend(fp32_path: Path, full_path: Path, calibration: Sequence[Frame], held: HeldOut, target: float,
+            opts: Int8Options, report: Int8Report, work: Path) -> Path:
+    """Step 3b: the fully quantised graph with :data:`EXTENDED_OPS` quantised too, calibrated
+    for them by the chosen method; returns it where it meets ``target`` and runs faster than
+    ``full_path`` (interleaved, one process), else ``full_path``."""
+    why = ("off" if not opts.extend else "symmetric (TensorRT) activations" if opts.symmetric
+           else f"{report.method} ranges cannot be reused" if report.method not in METHODS else "")
+    if why:
+        report.extended_skipped = why
+        return full_path
+    t0 = time.perf_counter()
+    ops = (*INT8_OPS, *EXTENDED_OPS)
+    cache = calibrate(fp32_path, calibration, [report.method], work, report, ops, "+extended")[report.method]
+    path = quantize(fp32_path, work / "extended.onnx", report.method, cache, (), False, calibration, ops)
+    trial = Trial(report.method, (), held.per_frame(path))
+    report.extended = trial
+    log.info("int8: extended (%s quantised too): agreement mean %.4f, worst %.4f", ", ".join(EXTENDED_OPS),
+             trial.mean, trial.worst)
+    if trial.mean >= target:
+        ms = latency_ms({"int8 full": full_path, "int8 extended": path}, held.frames[0])
+        report.extended_ms = ms
+        report.extended_kept = ms["int8 extended"] < ms["int8 full"]
+    if report.extended_kept:
+        report.final = trial
+    report.timings_s["extended"] = time.perf_counter() - t0
+    return path if report.extended_kept else full_path
 
 
 def _search(fp32_path: Path, qdq_path: Path, method: str, held: HeldOut, target: float, opts: Int8Options,
@@ -1291,7 +1354,7 @@ def _measure_costs(fp32_path: Path, full_path: Path, final_path: Path, report: I
     kept = report.kept
     # Two sessions at a time (three FP32-sized arenas at 720x900 would be a few GB more).
     report.latency_ms = latency_ms({"fp32": fp32_path, "int8 full": full_path}, held.frames[0])
-    if kept:
+    if kept or final_path != full_path:
         pair = latency_ms({"int8 full": full_path, "int8": final_path}, held.frames[0])
         report.latency_ms["int8"] = pair["int8"] + report.latency_ms["int8 full"] - pair["int8 full"]
     if kept:

@@ -15,11 +15,16 @@ from omniunet_bench import plot, table
 SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "int8_weight_sets.py"
 
 
-@pytest.fixture(scope="module")
-def run(tmp_path_factory):
+def _script():
     spec = importlib.util.spec_from_file_location("int8_weight_sets", SCRIPT)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    mod = _script()
     tmp = tmp_path_factory.mktemp("sets")
     out, keep = tmp / "int8" / "rows.json", tmp / "keep"
     out.parent.mkdir()
@@ -77,3 +82,30 @@ def test_the_kept_int8_graph_in_the_harness(run, capsys):
     assert rc == 1 and capsys.readouterr().err.strip().splitlines()[-1] == (
         "omniunet-bench: --precision fp32: outlier_int8.onnx is an int8 model (it offers int8 only); leave"
         " --precision out, or export the model at fp32")
+
+
+def test_a_set_from_a_checkpoint_file(run):
+    """``--checkpoint NAME=PATH``: the weights of the file, checked and exported as the export
+    does; the kept outlier checkpoint gives the outlier row's graph and its min-max agreement."""
+    from omniunet_edge.contract import sha256_file
+
+    rows, keep, tmp = run
+    mod = _script()
+    out = tmp / "from_file.json"
+    ckpt = keep / "outlier.pt"
+    assert mod.main(["--small", "--sets", "", "--checkpoint", f"again={ckpt}", "--calibration", "minmax",
+                     "--no-search", "--no-fp16", "--runs", "1", "--json", str(out)]) == 0
+    (r,) = json.loads(out.read_text())
+    assert r["set"] == "again" and r["seed"] is None
+    assert r["checkpoint"] == {"path": str(ckpt), "sha256": sha256_file(ckpt)}
+    assert r["agreement_full"]["mean"] == rows[0]["methods"]["minmax"]
+    assert r["kept_nodes"] == 0 and r["fp16"] is None
+
+
+@pytest.mark.parametrize("spec, message", [("nosep", "--checkpoint: NAME=PATH, not 'nosep'"),
+                                           ("timm=x.pt", "the name 'timm' is taken"),
+                                           ("mine=/nonexistent.pt", "no such file /nonexistent.pt")])
+def test_bad_checkpoint_arguments(spec, message, capsys):
+    with pytest.raises(SystemExit) as exc:
+        _script().main(["--small", "--checkpoint", spec])
+    assert exc.value.code == 2 and message in capsys.readouterr().err

@@ -112,8 +112,18 @@ def test_int8_table_rows(tmp_path):
     lines = text.splitlines()
     assert len(lines) == 4
     assert lines[2] == (f"| x.json | {XEON} | timm (published) | 720x900 | percentile | 90.57 % | 95.00 % | 96.85 %"
-                        " (96.80 %) | refused (99 %) | 1200 | 900 | 0.750 | 85/175 | 337 | 7514 | 99.81 % (met) | 700 |")
+                        " (96.80 %) | refused (99 %) | 1200 | 900 | 0.750 | 85/175 | - | 337 | 7514 | 99.81 % (met) | 700 |")
     assert "| met (99 %) |" in lines[3] and "99.21 %" in lines[3]
+
+
+def test_int8_table_extended_cell():
+    trial = {"mean": 0.9998, "worst": 0.9998}
+    cells = [table._extended(e) for e in (
+        None, {"trial": None, "kept": False, "ms": {}, "skipped": "off"},
+        {"trial": trial, "kept": True, "ms": {"int8 full": 736.2, "int8 extended": 606.4}},
+        {"trial": trial, "kept": False, "ms": {"int8 full": 700.0, "int8 extended": 710.0}},
+        {"trial": {"mean": 0.95, "worst": 0.94}, "kept": False, "ms": {}})]
+    assert cells == ["-", "-", "kept: 606 vs 736 ms", "not kept (99.98 %, 710 vs 700 ms)", "not kept (95.00 %)"]
 
 
 def test_readme_int8_table_is_current():
@@ -139,3 +149,25 @@ def test_readme_weight_set_runs_table_is_current():
     between = readme[readme.index(table.SETS_BEGIN) + len(table.SETS_BEGIN) + 1: readme.index(table.SETS_END)]
     assert between == table.render_weight_set_runs(table.load_records(RESULTS),
                                                    table.load_weight_set_rows(RESULTS)) + "\n"
+
+
+def test_weight_bits_table_rows(tmp_path):
+    (tmp_path / "weight_bits").mkdir()
+    rows = [{"set": "kaiming", "architecture": "published", "size": [720, 900], "weights_rounded": 94,
+             "agreement": {"8": {"mean": 0.9149, "worst": 0.91}, "12": {"mean": 0.9944, "worst": 0.99},
+                           "fp16w": {"mean": 0.9971, "worst": 0.997}}},
+            {"set": "timm", "architecture": "small", "size": [72, 104], "weights_rounded": 59,
+             "agreement": {"10": {"mean": 0.99, "worst": 0.98}, "fp16w": {"mean": 1.0, "worst": 1.0},
+                           "gptq8": {"mean": 0.9764, "worst": 0.97}}}]
+    (tmp_path / "weight_bits" / "b.json").write_text(json.dumps(rows))
+    lines = table.render_weight_bits(table.load_weight_bits_rows(tmp_path)).splitlines()
+    assert lines[0] == ("| record | weights | size | weights rounded | 8-bit | 10-bit | 12-bit | FP16 weights"
+                        " | 8-bit, MatMuls by GPTQ |")
+    assert lines[2:] == ["| b.json | kaiming (published) | 720x900 | 94 | 91.49 % | - | 99.44 % | 99.71 % | - |",
+                         "| b.json | timm (small) | 72x104 | 59 | - | 99.00 % | - | 100.00 % | 97.64 % |"]
+
+
+def test_readme_weight_bits_table_is_current():
+    readme = (RESULTS.parent / "README.md").read_text()
+    between = readme[readme.index(table.BITS_BEGIN) + len(table.BITS_BEGIN) + 1: readme.index(table.BITS_END)]
+    assert between == table.render_weight_bits(table.load_weight_bits_rows(RESULTS)) + "\n"

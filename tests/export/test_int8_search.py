@@ -272,3 +272,66 @@ def test_weight_sets_differ_from_each_other_and_the_rule(sets, small_state_dict,
     ratios = [float(out[k].max()) for k in out if k.endswith(("norm1.weight", "norm2.weight"))]
     assert max(ratios) >= 20 and min(ratios) == 1.0
     assert sum(r >= 20 for r in ratios) >= 5
+
+
+def _ops_quantised(path) -> set[str]:
+    """Op types of the nodes a QDQ graph runs in 8 bits: every input an initialiser or a
+    DequantizeLinear's output, every output read by QuantizeLinear nodes alone."""
+    g = onnx.load(str(path)).graph
+    inits = {i.name for i in g.initializer}
+    dq = {o for n in g.node if n.op_type == "DequantizeLinear" for o in n.output}
+    readers: dict[str, set[str]] = {}
+    for n in g.node:
+        for i in n.input:
+            readers.setdefault(i, set()).add(n.op_type)
+    return {n.op_type for n in g.node if n.op_type not in ("QuantizeLinear", "DequantizeLinear")
+            and all(i in dq or i in inits for i in n.input if i)
+            and all(readers.get(o) == {"QuantizeLinear"} for o in n.output)}
+
+
+def test_extended_graph_where_the_full_one_holds(outlier_onnx, frames, tmp_path):
+    """Full quantisation meets a low target: the extended graph (Add, Transpose, ... quantised
+    too) is measured; it is the one written exactly when it meets the target and ran faster."""
+    from omniunet_export.int8_search import EXTENDED_OPS, Int8Options, search_int8
+    from omniunet_export.precision import label_agreement
+
+    calib, held = frames
+    out = tmp_path / "q.onnx"
+    r = search_int8(outlier_onnx, out, calib, held, 0.5, Int8Options(calibration="minmax"))
+    assert r.met and not r.kept_nodes and r.extended is not None and not r.extended_skipped
+    assert r.extended.mean >= 0.5 and set(r.extended_ms) == {"int8 full", "int8 extended"}
+    assert r.extended_kept == (r.extended_ms["int8 extended"] < r.extended_ms["int8 full"])
+    assert "minmax+extended" in r.calibration_s
+    written = _ops_quantised(out)
+    assert bool(written & set(EXTENDED_OPS)) == r.extended_kept
+    assert {"MatMul", "Conv"} <= written
+    assert abs(label_agreement(outlier_onnx, out, held).mean - r.final.mean) < 1e-9
+    assert (r.final is r.extended) == r.extended_kept
+    d = r.to_dict()["extended"]
+    assert d["kept"] == r.extended_kept and d["ops"] == list(EXTENDED_OPS) and d["trial"]["mean"] == r.extended.mean
+    assert ("; extended (" if r.extended_kept else "; not extended (") in r.summary()
+
+
+@pytest.mark.parametrize("options, why", [({"extend": False}, "off"), ({"symmetric": True}, "symmetric (TensorRT) activations")])
+def test_extended_graph_not_tried(outlier_onnx, frames, tmp_path, options, why):
+    from omniunet_export.int8_search import EXTENDED_OPS, Int8Options, search_int8
+
+    calib, held = frames
+    r = search_int8(outlier_onnx, tmp_path / "q.onnx", calib, held, 0.5,
+                    Int8Options(calibration="minmax", measure_latency=False, **options))
+    assert r.met and r.extended is None and r.extended_skipped == why
+    assert not _ops_quantised(tmp_path / "q.onnx") & set(EXTENDED_OPS)
+
+
+def test_extended_graph_forced_on_a_small_graph(outlier_onnx, frames, tmp_path):
+    """The extended graph itself, whatever the timing: its extra ops carry Q/DQ and its
+    agreement is the one the report gives."""
+    from omniunet_export.int8_search import EXTENDED_OPS, INT8_OPS, HeldOut, calibrate, quantize
+
+    calib, held = frames
+    ops = (*INT8_OPS, *EXTENDED_OPS)
+    cache = calibrate(outlier_onnx, calib[:2], ["minmax"], tmp_path, op_types=ops, tag="+x")["minmax"]
+    assert cache.name == "calibration_minmax+x.json"
+    path = quantize(outlier_onnx, tmp_path / "x.onnx", "minmax", cache, op_types=ops)
+    assert {"Add", "Transpose", "Reshape"} <= _ops_quantised(path)
+    assert 0.5 < float(np.mean(HeldOut(outlier_onnx, held).per_frame(path))) <= 1.0

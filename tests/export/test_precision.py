@@ -121,12 +121,15 @@ def test_int8_calibrated_on_a_users_frames(tmp_path, small_onnx, capsys):
 
 def test_int8_that_meets_its_target_is_not_searched(tmp_path, small_onnx):
     """Min-max is tried first; when the fully quantised graph already meets the target no
-    other method is calibrated and no block is kept in FP32 (the export's cost is unchanged)."""
+    other method is calibrated and no block is kept in FP32; only the extended graph (its
+    ops quantised too, min-max again) is tried beside it."""
     from omniunet_export import precision
 
     a = precision.lower_precision(small_onnx, tmp_path / "q.onnx", "int8", height=SMALL_SIZE[0], width=SMALL_SIZE[1],
                                   min_agreement=0.9)
     r = a.int8
-    assert r.method == "minmax" and list(r.methods) == ["minmax"] and set(r.calibration_s) == {"minmax"}
-    assert not r.searched and r.kept_nodes == () and a.per_frame == r.full.per_frame
+    assert r.method == "minmax" and list(r.methods) == ["minmax"]
+    assert set(r.calibration_s) == {"minmax", "minmax+extended"}
+    assert not r.searched and r.kept_nodes == ()
+    assert a.per_frame == (r.extended if r.extended_kept else r.full).per_frame
     assert "fully quantised" in r.summary() and {"fp32", "int8 full"} <= set(r.latency_ms)
