@@ -27,7 +27,7 @@ and JSON-writes for each set:
   (of calibration, and of the whole lowering).
 
 ``--keep DIR`` keeps each set's checkpoint (``SET.pt``) and graphs (``SET_fp32.onnx``,
-``SET_int8.onnx``, the refused one too) there, for ``omniunet-bench --model SET_int8.onnx
+``SET_int8.onnx``, the refused one too, ``SET_fp16.onnx``) there, for ``omniunet-bench --model SET_int8.onnx
 --checkpoint SET.pt --baseline torch``.
 
 Peak RSS is the kernel's high-water mark (``VmHWM``), restarted before each phase through
@@ -78,7 +78,7 @@ def stamp(fp32: Path, lowered: Path, precision: str = "int8") -> None:
 def run_set(name: str, args, cfg, work: Path) -> dict[str, object]:
     import torch
     from omniunet_export import precision, weights
-    from omniunet_export.exporter import export_onnx
+    from omniunet_export.exporter import architecture_name, export_onnx
     from omniunet_export.int8_search import (
         Int8Options,
         peak_rss_mb,
@@ -93,7 +93,9 @@ def run_set(name: str, args, cfg, work: Path) -> dict[str, object]:
     else:
         from omniunet_export.checkpoint import load_checkpoint
 
-        sd = load_checkpoint(source).model.state_dict()  # checked as the export checks it
+        loaded = load_checkpoint(source).model  # checked as the export checks it
+        sd, cfg = loaded.state_dict(), loaded.cfg
+        del loaded
     ckpt = work / f"{name}.pt"
     torch.save({"state_dict": {f"module.{k}": v for k, v in sd.items()}}, ckpt)  # as a training script writes it
     del sd
@@ -132,7 +134,7 @@ def run_set(name: str, args, cfg, work: Path) -> dict[str, object]:
         fp16_row["ms_per_frame"] = lat.pop("fp16")
     final, full = report.final, report.full
     row = {
-        "set": name, "seed": None if source else args.seed, "architecture": "small" if args.small else "published",
+        "set": name, "seed": None if source else args.seed, "architecture": architecture_name(cfg),
         "checkpoint": {"path": str(source), "sha256": sha256_file(source)} if source else None,
         "size": [args.height, args.width], "target": target, "met": report.met,
         "refusal": None if report.met else report.refusal(),
@@ -168,6 +170,7 @@ def line(r: dict) -> str:
     ms = r["ms_per_frame"]
     return (f"{r['set']:8s} {r['method']:10s} agreement full {100 * f['mean']:.2f} % -> {100 * a['mean']:.2f} %"
             f" (worst {100 * a['worst']:.2f} %) {'MET' if r['met'] else 'REFUSED'};"
+            + (" extended ops quantised too;" if (r.get("extended") or {}).get("kept") else "")
             + (f" 8-bit weights alone {100 * r['agreement_weights_only']:.2f} %;" if r.get("agreement_weights_only") else "")
             + f" ms/frame fp32 {ms['fp32']:.1f} int8 {ms['int8']:.1f};"
             + (f" fp16 {100 * r['fp16']['agreement']['mean']:.2f} % {r['fp16']['ms_per_frame']:.1f} ms;" if r.get("fp16") else "")

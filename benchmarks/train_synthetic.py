@@ -1,7 +1,7 @@
 """Train OmniUnet briefly on synthetic scenes: the nearest thing to a trained checkpoint this
 machine can make, for measuring what lowering does to weights that have learnt something.
 
-    .venv/bin/python benchmarks/train_synthetic.py OUT.pt [--steps 300] [--crop 256x320] [--scenes 48]
+    .venv/bin/python benchmarks/train_synthetic.py OUT.pt [--steps 400] [--crop 256x320] [--scenes 48]
         [--lr 3e-4] [--seed 0] [--small]
 
 No trained OmniUnet weights are published and nothing here downloads any. This starts from
@@ -126,7 +126,7 @@ def train(out: Path, *, steps: int, crop: tuple[int, int], scenes: int, lr: floa
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("out", type=Path, help="where to write the state_dict")
-    p.add_argument("--steps", type=int, default=300)
+    p.add_argument("--steps", type=int, default=400)
     p.add_argument("--crop", default="256x320", help="training crop HxW (default %(default)s)")
     p.add_argument("--scenes", type=int, default=48, help="distinct scenes to crop from (default %(default)s)")
     p.add_argument("--lr", type=float, default=3e-4, help="peak learning rate (default %(default)s)")

@@ -140,6 +140,7 @@ def small_graphs(sets: list[str], work: Path, height: int, width: int) -> dict[s
 
 
 def main(argv: list[str] | None = None) -> int:
+    from omniunet_export.exporter import architecture_name, config_from_metadata
     from omniunet_export.weights import WEIGHT_SETS
 
     from omniunet_edge.contract import ModelInfo, sha256_file
@@ -179,7 +180,7 @@ def main(argv: list[str] | None = None) -> int:
             info = ModelInfo.from_metadata(read_metadata(path))
             t0 = time.perf_counter()
             res = agreement_by_bits(path, bits, info.height, info.width, gptq=args.gptq)
-            row = {"set": name, "architecture": "small" if args.small else "published",
+            row = {"set": name, "architecture": architecture_name(config_from_metadata(info)),
                    "size": [info.height, info.width], "sha256_fp32": sha256_file(path),
                    "weights_rounded": res.pop("weights_rounded"),
                    "agreement": {k: {"mean": float(np.mean(v)), "worst": float(min(v))} for k, v in res.items()},

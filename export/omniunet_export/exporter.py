@@ -90,6 +90,17 @@ def architecture_metadata(cfg: OmniUnetConfig) -> dict[str, object]:
     }
 
 
+def architecture_name(cfg: OmniUnetConfig) -> str:
+    """``"published"``, ``"small"`` (:data:`omniunet_edge.sample.SMALL_ARCHITECTURE`) or
+    ``"custom"``: which widths, depths and heads ``cfg`` has."""
+    from omniunet_edge.sample import SMALL_ARCHITECTURE
+
+    arch = architecture_metadata(cfg)
+    if arch == architecture_metadata(OmniUnetConfig()):
+        return "published"
+    return "small" if arch == architecture_metadata(OmniUnetConfig(**SMALL_ARCHITECTURE)) else "custom"
+
+
 def config_from_metadata(info: ModelInfo) -> OmniUnetConfig:
     """The :class:`OmniUnetConfig` an export was made from (published defaults where the
     metadata predates the architecture key)."""

@@ -57,8 +57,9 @@ Everything goes through ``onnxruntime.quantization`` (1.32):
    Split, Gather, GatherND, Slice) are quantised too, from ranges calibrated for them by the
    chosen method; that graph is kept when it meets the target as well and runs faster than
    the plain one (interleaved, one process). On weights trained on synthetic scenes
-   (``benchmarks/train_synthetic.py``) at 720x900 it ran 606 ms a frame against 736 ms, at the
-   same 99.98 % agreement. Not with symmetric (TensorRT) activations, nor after a search.
+   (``benchmarks/train_synthetic.py``) at 720x900 it ran 640 ms a frame against 778 ms, at the
+   same 99.98 % agreement (``benchmarks/results/int8/20261213T205710_weight_sets_720x900.json``).
+   Not with symmetric (TensorRT) activations, nor after a search.
 4. **Cost.** The latency of the FP32, fully quantised and final graphs (median of
    :data:`LATENCY_RUNS` interleaved runs, two graphs at a time, one process) and what each
    kept group costs: the

@@ -253,3 +253,15 @@ def test_export_says_what_it_is_doing(small_state_dict, tmp_path, caplog):
     starts = [next(i for i, m in enumerate(messages) if m.startswith(p)) for p in ("exporting the 64x64 graph",
                                                                                  "exported 64x64 in", "verifying:")]
     assert starts == sorted(starts)
+
+
+def test_architecture_name():
+    from omniunet_export.exporter import architecture_name
+    from omniunet_export.model import OmniUnetConfig
+
+    from omniunet_edge.sample import SMALL_ARCHITECTURE
+
+    assert architecture_name(OmniUnetConfig()) == "published"
+    assert architecture_name(OmniUnetConfig(**SMALL_ARCHITECTURE)) == "small"
+    assert architecture_name(OmniUnetConfig(embed_dim=32)) == "custom"
+    assert architecture_name(OmniUnetConfig(n_classes=5)) == "published"  # the classes are not the architecture
