@@ -5,18 +5,20 @@ machine can make, for measuring what lowering does to weights that have learnt s
         [--lr 3e-4] [--seed 0] [--small]
 
 No trained OmniUnet weights are published and nothing here downloads any. This starts from
-timm's Swin init (:func:`omniunet_export.weights.timm_state_dict`, the published
-architecture; ``--small``: the reduced test one at the small rig) and trains it with AdamW (a tenth of the steps
-warming up, then cosine decay) and cross-entropy at the network's output stride on ``--scenes`` synthetic scenes whose layout
-varies with the seed (:func:`omniunet_edge.sample.synthetic_scene` with ``vary=True``:
-compact soil, warm loose sand, cool rocks standing out of the plane, a bush), registered and
-normalised as the runtime does (:class:`~omniunet_edge.registration.Registrar`,
-:func:`~omniunet_edge.normalise.normalise`), a random crop a step, with the decoder's BatchNorm
-statistics frozen at the init's (one frame a step has no batch statistics worth keeping). It writes a plain
-``state_dict``, as the published training code does, and prints the loss and the pixel
-accuracy against the scenes' class maps on held-out scenes (seeds from 1000) at full size.
+timm's Swin init (:func:`omniunet_export.weights.timm_state_dict`, the published architecture;
+``--small``: the reduced test one at the small rig) and trains it with AdamW (a tenth of the
+steps warming up, then cosine decay) and cross-entropy at the network's output stride on
+``--scenes`` synthetic scenes whose layout varies with the seed
+(:func:`omniunet_edge.sample.synthetic_scene` with ``vary=True``: compact soil, warm loose
+sand, cool rocks standing out of the plane, a bush), registered and normalised as the runtime
+does (:class:`~omniunet_edge.registration.Registrar`,
+:func:`~omniunet_edge.normalise.normalise`), a random crop a step, with the decoder's
+BatchNorm statistics frozen at the init's (one frame a step has no batch statistics worth
+keeping). It writes a plain ``state_dict``, as the published training code does, and prints
+the loss and the pixel accuracy against the scenes' class maps on held-out scenes (seeds from
+1000) at full size.
 
-It is not a terrain model: the scenes are five ellipses on a plane. What it gives is weights
+It is not a terrain model: the scenes are a few ellipses on a plane. What it gives is weights
 past initialisation, with the confident logits training leaves, where the random weight sets
 of :mod:`omniunet_export.weights` have near-tied ones.
 """
