@@ -49,32 +49,6 @@ def scene_sample(cal, seed: int):
     return norm.image, norm.modalities, reg.crop(s.labels).astype(np.int64)
 
 
-def _train_steps(model, opt, sched, pool, rng, steps: int, crop: tuple[int, int], size: tuple[int, int],
-                 losses: list[float], t0: float) -> None:
-    import torch
-
-    from omniunet_edge.contract import OUTPUT_STRIDE
-
-    (ch, cw), (h, w) = crop, size
-    for step in range(steps):
-        image, mods, labels = pool[int(rng.integers(len(pool)))]
-        y0, x0 = int(rng.integers(h - ch + 1)), int(rng.integers(w - cw + 1))
-        x = torch.from_numpy(image[:, :, y0:y0 + ch, x0:x0 + cw].copy())
-        target = torch.from_numpy(labels[y0 + OUTPUT_STRIDE // 2:y0 + ch:OUTPUT_STRIDE,
-                                         x0 + OUTPUT_STRIDE // 2:x0 + cw:OUTPUT_STRIDE][None].copy())
-        logits = model(x, torch.from_numpy(mods))
-        loss = torch.nn.functional.cross_entropy(logits, target)
-        opt.zero_grad()
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0, foreach=True)
-        opt.step()
-        sched.step()
-        losses.append(float(loss.detach()))
-        if (step + 1) % 25 == 0 or step + 1 == steps:
-            print(f"step {step + 1}/{steps} loss {np.mean(losses[-25:]):.4f}"
-                  f" ({(time.perf_counter() - t0) / (step + 1):.2f} s/step)", flush=True)
-
-
 def train(out: Path, *, steps: int, crop: tuple[int, int], scenes: int, lr: float, seed: int, small: bool) -> dict:
     import torch
     from omniunet_export import weights
@@ -106,7 +80,23 @@ def train(out: Path, *, steps: int, crop: tuple[int, int], scenes: int, lr: floa
     losses = []
     t0 = time.perf_counter()
     with torch.enable_grad():  # whatever grad mode the caller left on
-        _train_steps(model, opt, sched, pool, rng, steps, (ch, cw), (h, w), losses, t0)
+        for step in range(steps):
+            image, mods, labels = pool[int(rng.integers(len(pool)))]
+            y0, x0 = int(rng.integers(h - ch + 1)), int(rng.integers(w - cw + 1))
+            x = torch.from_numpy(image[:, :, y0:y0 + ch, x0:x0 + cw].copy())
+            target = torch.from_numpy(labels[y0 + OUTPUT_STRIDE // 2:y0 + ch:OUTPUT_STRIDE,
+                                             x0 + OUTPUT_STRIDE // 2:x0 + cw:OUTPUT_STRIDE][None].copy())
+            logits = model(x, torch.from_numpy(mods))
+            loss = torch.nn.functional.cross_entropy(logits, target)
+            opt.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0, foreach=True)
+            opt.step()
+            sched.step()
+            losses.append(float(loss.detach()))
+            if (step + 1) % 25 == 0 or step + 1 == steps:
+                print(f"step {step + 1}/{steps} loss {np.mean(losses[-25:]):.4f}"
+                      f" ({(time.perf_counter() - t0) / (step + 1):.2f} s/step)", flush=True)
     model.eval()
     accuracy = []
     with torch.no_grad():

@@ -1348,15 +1348,20 @@ def group_times_ms(times: dict[str, float], groups: dict[str, tuple[str, ...]]) 
 def _measure_costs(fp32_path: Path, full_path: Path, final_path: Path, report: Int8Report, held: HeldOut,
                    caches: dict[str, Path], opts: Int8Options, budget: _Budget, work: Path) -> None:
     """Latency of the FP32, fully quantised and final graphs (FP32 and full interleaved, then
-    full and final; the final figure is the full one plus the second pair's difference), and
+    full and final, or the pair step 3b measured; the final figure is the full one plus the
+    second pair's difference), and
     what each kept group costs: its nodes' time in the final graph less that in the fully
     quantised one (ORT's profiler; the Q/DQ nodes between groups count in the totals only)."""
     t0 = budget.clock()
     kept = report.kept
     # Two sessions at a time (three FP32-sized arenas at 720x900 would be a few GB more).
     report.latency_ms = latency_ms({"fp32": fp32_path, "int8 full": full_path}, held.frames[0])
-    if kept or final_path != full_path:
+    pair = None
+    if report.extended_kept:  # the extended graph's pair, measured when it was chosen
+        pair = {"int8 full": report.extended_ms["int8 full"], "int8": report.extended_ms["int8 extended"]}
+    elif kept:
         pair = latency_ms({"int8 full": full_path, "int8": final_path}, held.frames[0])
+    if pair is not None:
         report.latency_ms["int8"] = pair["int8"] + report.latency_ms["int8 full"] - pair["int8 full"]
     if kept:
         sub = {g: report.groups[g] for g in kept}

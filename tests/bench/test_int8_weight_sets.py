@@ -4,22 +4,17 @@ are what the harness can time."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
 
 from omniunet_bench import plot, table
 
-SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "int8_weight_sets.py"
+from .scripts import load
 
 
 def _script():
-    spec = importlib.util.spec_from_file_location("int8_weight_sets", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load("int8_weight_sets")
 
 
 @pytest.fixture(scope="module")

@@ -3,23 +3,18 @@ moved from their init, on frames made as the runtime makes them."""
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 torch = pytest.importorskip("torch")
 
-SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "train_synthetic.py"
+from .scripts import load
 
 
 @pytest.fixture(scope="module")
 def ts():
-    spec = importlib.util.spec_from_file_location("train_synthetic", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load("train_synthetic")
 
 
 def test_samples_are_the_runtimes_inputs_with_their_class_map(ts):

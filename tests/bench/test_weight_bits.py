@@ -3,9 +3,7 @@ exactly as ``quantize_static`` does at 8 bits, and its rows say what more bits b
 
 from __future__ import annotations
 
-import importlib.util
 import json
-from pathlib import Path
 
 import numpy as np
 import onnx
@@ -14,16 +12,14 @@ from onnx import numpy_helper
 
 pytest.importorskip("torch")
 
-SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "weight_bits.py"
+from .scripts import load
+
 H, W = 72, 104
 
 
 @pytest.fixture(scope="module")
 def wb():
-    spec = importlib.util.spec_from_file_location("weight_bits", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load("weight_bits")
 
 
 @pytest.fixture(scope="module")

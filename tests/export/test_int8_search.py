@@ -302,6 +302,11 @@ def test_extended_graph_where_the_full_one_holds(outlier_onnx, frames, tmp_path)
     assert r.extended.mean >= 0.5 and set(r.extended_ms) == {"int8 full", "int8 extended"}
     assert r.extended_kept == (r.extended_ms["int8 extended"] < r.extended_ms["int8 full"])
     assert "minmax+extended" in r.calibration_s
+    if r.extended_kept:  # the final time comes from the pair step 3b measured, not a second run
+        assert r.latency_ms["int8"] == pytest.approx(
+            r.latency_ms["int8 full"] + r.extended_ms["int8 extended"] - r.extended_ms["int8 full"])
+    else:
+        assert "int8" not in r.latency_ms
     written = _ops_quantised(out)
     assert bool(written & set(EXTENDED_OPS)) == r.extended_kept
     assert {"MatMul", "Conv"} <= written
