@@ -76,7 +76,9 @@ def peer_worker(conn, model_path: str, name: str, image, modalities, threads: in
     except Exception:
         conn.send(("error", traceback.format_exc()))
         return
-    from .workers import _peak_rss_mb, _serve
+    from omniunet_edge.memory import peak_rss_mb
+
+    from .workers import _serve
 
     def run() -> float:
         t = time.perf_counter()
@@ -86,7 +88,7 @@ def peer_worker(conn, model_path: str, name: str, image, modalities, threads: in
     def labels():
         return request.infer(feeds)[labels_out]
 
-    _serve(conn, {"run": run, "labels": labels, "info": lambda: {"peak_rss_mb": _peak_rss_mb()}})
+    _serve(conn, {"run": run, "labels": labels, "info": lambda: {"peak_rss_mb": peak_rss_mb()}})
 
 
 def _runtime_peer(conn, model_path: str, image, modalities, threads: int) -> None:
@@ -103,7 +105,9 @@ def _runtime_peer(conn, model_path: str, image, modalities, threads: int) -> Non
     except Exception:
         conn.send(("error", traceback.format_exc()))
         return
-    from .workers import _peak_rss_mb, _serve
+    from omniunet_edge.memory import peak_rss_mb
+
+    from .workers import _serve
 
     def run() -> float:
         t = time.perf_counter()
@@ -111,4 +115,4 @@ def _runtime_peer(conn, model_path: str, image, modalities, threads: int) -> Non
         return (time.perf_counter() - t) * 1e3
 
     _serve(conn, {"run": run, "labels": lambda: session.run(image, modalities)[0],
-                  "info": lambda: {"peak_rss_mb": _peak_rss_mb()}})
+                  "info": lambda: {"peak_rss_mb": peak_rss_mb()}})

@@ -12,28 +12,17 @@ from __future__ import annotations
 
 import logging
 import multiprocessing as mp
-import resource
 import time
 import traceback
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from omniunet_edge.memory import peak_rss_mb
+
 from .profiles import BenchError
 
 log = logging.getLogger(__name__)
-
-def _peak_rss_mb() -> float:
-    """This process's peak resident set. VmHWM belongs to the process's own memory map;
-    ru_maxrss would carry the parent's peak across the spawn's execve."""
-    try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith("VmHWM:"):
-                return int(line.split()[1]) / 1024.0  # kB
-    except OSError:
-        pass
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-
 
 def _serve(conn, handlers: dict[str, Any]) -> None:
     while True:
@@ -90,7 +79,7 @@ def ours_worker(conn, model_path: str, device: str, pipeline: bool, rig: dict | 
         return {"total_ms": r.timings["total"], "stages": r.timings}
 
     def info() -> dict:
-        return {"providers": seg.providers, "node_assignment": seg.node_assignment(), "peak_rss_mb": _peak_rss_mb(),
+        return {"providers": seg.providers, "node_assignment": seg.node_assignment(), "peak_rss_mb": peak_rss_mb(),
                 "model": seg.info.to_metadata(), "size": [h, w]}
 
     def labels():
@@ -138,7 +127,7 @@ def torch_worker(conn, model_path: str, checkpoint: str | None, extra_modality: 
 
     def info_() -> dict:
         gpu = torch.cuda.max_memory_allocated() / 2**20 if dev.type == "cuda" else None
-        return {"peak_rss_mb": _peak_rss_mb(), "gpu_peak_mb": gpu, "device": str(dev)}
+        return {"peak_rss_mb": peak_rss_mb(), "gpu_peak_mb": gpu, "device": str(dev)}
 
     _serve(conn, {"run": run, "info": info_})
 

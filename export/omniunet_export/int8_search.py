@@ -91,7 +91,8 @@ from pathlib import Path
 import numpy as np
 import onnx
 
-from omniunet_edge import contract
+from omniunet_edge import contract, memory
+from omniunet_edge.memory import peak_rss_mb, reset_peak_rss  # noqa: F401  (re-exported for the weight-set script)
 from omniunet_edge.errors import ExportError
 
 log = logging.getLogger(__name__)
@@ -459,51 +460,6 @@ def latency_ms(paths: dict[str, Path], frame: Frame, runs: int = LATENCY_RUNS) -
     return {k: statistics.median(v) for k, v in times.items()}
 
 
-_peak_before_reset = 0.0
-
-
-def _hwm_mb() -> float:
-    try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith("VmHWM:"):
-                return int(line.split()[1]) / 1024
-    except OSError:
-        pass
-    import resource
-
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-
-
-def _peak_rss_reset() -> bool:
-    """Restart the kernel's RSS high-water mark (``/proc/self/clear_refs``), remembering the
-    peak so far for :func:`peak_rss_mb`; False where it cannot be reset."""
-    global _peak_before_reset
-    _peak_before_reset = max(_peak_before_reset, _hwm_mb())
-    try:
-        Path("/proc/self/clear_refs").write_text("5")
-        return True
-    except OSError:
-        return False
-
-
-def _peak_rss_mb() -> float:
-    """Peak RSS since the last :func:`_peak_rss_reset`."""
-    return _hwm_mb()
-
-
-def reset_peak_rss() -> None:
-    """Start measuring :func:`peak_rss_mb` from now."""
-    global _peak_before_reset
-    _peak_rss_reset()
-    _peak_before_reset = 0.0
-
-
-def peak_rss_mb() -> float:
-    """Peak RSS (MB) of this process since :func:`reset_peak_rss`, across the resets the
-    calibration makes to measure itself."""
-    return max(_peak_before_reset, _hwm_mb())
-
-
 # ---------------------------------------------------------------------------------------
 # Calibration and quantisation
 # ---------------------------------------------------------------------------------------
@@ -618,7 +574,7 @@ def calibrate(fp32_path: Path, frames: Sequence[Frame], methods: Sequence[str], 
         ["histogram"] if any(m in ("percentile", "entropy") for m in todo) else [])
     for kind in passes:
         t0 = time.perf_counter()
-        exact_rss = _peak_rss_reset()
+        exact_rss = memory.mark()
         aug = workdir / f"augmented_{kind}.onnx"
         with contextlib.redirect_stdout(io.StringIO()):  # ORT prints progress lines
             if kind == "minmax":
@@ -654,7 +610,7 @@ def calibrate(fp32_path: Path, frames: Sequence[Frame], methods: Sequence[str], 
         if report is not None:
             names = "+".join(results) + tag
             report.calibration_s[names] = time.perf_counter() - t0
-            report.calibration_peak_rss_mb[names] = _peak_rss_mb() if exact_rss else float("nan")
+            report.calibration_peak_rss_mb[names] = memory.hwm_mb() if exact_rss else float("nan")
         log.info("int8: %s%s calibration on %d frames in %.1f s", "/".join(results), tag,
                  len(frames) if kind == "minmax" else min(len(frames), HISTOGRAM_FRAMES), time.perf_counter() - t0)
     return out

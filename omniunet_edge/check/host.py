@@ -17,10 +17,8 @@ from __future__ import annotations
 
 import os
 import platform
-import resource
 import shutil
 import subprocess
-import sys
 from collections.abc import Callable
 from pathlib import Path
 
@@ -95,6 +93,46 @@ def detect_host(root: Path = Path("/"), gpu_name: str | None | Callable[[], str 
     return host
 
 
+#: x86 flags (``/proc/cpuinfo``) that change which integer and bf16 kernels ONNX Runtime's
+#: MLAS and OpenVINO pick: without VNNI the u8s8 path multiplies with ``vpmaddubsw``, whose
+#: int16 sums can saturate (ORT's quantisation docs: use reduce_range or u8u8 there).
+X86_KERNEL_FLAGS = ("avx2", "avx512f", "avx512_vnni", "avx_vnni", "avx512_bf16", "amx_tile", "amx_int8", "amx_bf16")
+
+
+def cpu_features(root: Path = Path("/"), machine: str | None = None) -> dict:
+    """The kernels this CPU offers that INT8 and BF16 figures depend on.
+
+    Returns a dict: ``arch`` (``x86_64``, ``aarch64``, ...), ``flags`` (the
+    :data:`X86_KERNEL_FLAGS` present, or ARM's ``asimddp``/``i8mm``/``bf16``), ``vnni``
+    (bool: AVX-512 VNNI or AVX-VNNI, ARM dot product), ``bf16`` and ``amx`` (bools) and
+    ``int8_kernels``: one line naming the INT8 path, e.g. ``x86 AVX-512 without VNNI``.
+    ``root``/``machine`` let tests read fake trees."""
+    machine = machine or platform.machine() or "unknown"
+    text = _read(root / "proc/cpuinfo") or ""
+    seen: set[str] = set()
+    for line in text.splitlines():
+        key, _, value = line.partition(":")
+        if key.strip().lower() in ("flags", "features"):
+            seen.update(value.split())
+    arm = machine.lower() in ("aarch64", "arm64") or machine.lower().startswith("arm")
+    if arm:
+        flags = [f for f in ("asimd", "asimddp", "i8mm", "bf16", "sve") if f in seen]
+        vnni, bf16, amx = "asimddp" in seen, "bf16" in seen, False
+        kernels = ("ARM NEON with dot product" + (" and I8MM" if "i8mm" in seen else "")) if vnni else "ARM NEON without dot product"
+    else:
+        flags = [f for f in X86_KERNEL_FLAGS if f in seen]
+        vnni = "avx512_vnni" in seen or "avx_vnni" in seen
+        bf16, amx = "avx512_bf16" in seen or "amx_bf16" in seen, "amx_tile" in seen
+        width = "AVX-512" if "avx512f" in seen else "AVX2" if "avx2" in seen else "SSE"
+        if not seen:
+            kernels = f"{machine} (CPU flags not readable)"
+        elif vnni:
+            kernels = f"x86 {width} with {'AVX-512 VNNI' if 'avx512_vnni' in seen else 'AVX-VNNI'}" + (", AMX" if amx else "")
+        else:
+            kernels = f"x86 {width} without VNNI"
+    return {"arch": machine, "flags": flags, "vnni": vnni, "bf16": bf16, "amx": amx, "int8_kernels": kernels}
+
+
 def paper_profiles(use_bench: bool = True) -> dict[str, dict]:
     """The paper's figure and device match per profile, from the benchmark package's
     profiles where installed, else :data:`PAPER`."""
@@ -125,12 +163,6 @@ def paper_figure(host: dict, size: tuple[int, int], profiles: dict[str, dict] | 
                     "note": "PyTorch eager FP32, 720x900, batch 1 (the paper)" if comparable else
                     f"the paper's figure is for 720x900; this model is {size[0]}x{size[1]}: not comparable"}
     return None
-
-
-def peak_rss_mb() -> float:
-    """Peak resident set size of this process so far, MB (Linux reports KiB)."""
-    kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    return round(kib / 1024 if sys.platform != "darwin" else kib / 2**20, 1)
 
 
 def gpu_memory_from_smi(text: str | None, pid: int) -> float | None:

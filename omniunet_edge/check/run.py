@@ -51,7 +51,8 @@ from ..errors import InputError, ModelError, OmniUnetError, one_line
 from ..providers import CPU, CUDA, TENSORRT, CUDAConfig, TensorRTConfig, cuda_options, physical_cores, tensorrt_options
 from . import assignment as assign
 from .compare import FrameFigures, compare_frame, percentile, summarise
-from .host import detect_host, gpu_memory_mb, paper_figure, peak_rss_mb, versions
+from ..memory import peak_rss_mb
+from .host import detect_host, gpu_memory_mb, paper_figure, versions
 from ..onnxfile import graph_op_types, metadata
 from .verdict import MIN_AGREEMENT, CheckReport, judge
 

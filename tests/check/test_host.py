@@ -66,8 +66,37 @@ def test_nvidia_smi_text():
 
 
 def test_this_machine():
-    assert host.peak_rss_mb() > 10
+    from omniunet_edge.memory import peak_rss_mb
+
+    assert peak_rss_mb() > 10
     v = host.versions()
     assert v["onnxruntime"] and v["omniunet_edge"] and v["python"]
     mb, how = host.gpu_memory_mb()
     assert (mb is None) == ("not" in how)
+
+
+def _cpuinfo(tmp_path, text):
+    (tmp_path / "proc").mkdir(exist_ok=True)
+    (tmp_path / "proc/cpuinfo").write_text(text)
+    return tmp_path
+
+
+@pytest.mark.parametrize("flags,vnni,kernels", [
+    ("fpu sse2 avx2 avx512f avx512bw", False, "x86 AVX-512 without VNNI"),
+    ("fpu avx2 avx512f avx512_vnni avx512_bf16 amx_tile amx_bf16", True, "x86 AVX-512 with AVX-512 VNNI, AMX"),
+    ("fpu avx2 avx_vnni", True, "x86 AVX2 with AVX-VNNI"),
+    ("fpu sse2 avx2", False, "x86 AVX2 without VNNI"),
+])
+def test_cpu_features_name_the_int8_kernels(tmp_path, flags, vnni, kernels):
+    root = _cpuinfo(tmp_path, f"processor\t: 0\nflags\t\t: {flags}\n\nprocessor\t: 1\nflags\t\t: {flags}\n")
+    got = host.cpu_features(root, machine="x86_64")
+    assert got["vnni"] is vnni and got["int8_kernels"] == kernels
+    assert got["amx"] is ("amx_tile" in flags) and got["bf16"] is ("avx512_bf16" in flags)
+
+
+def test_cpu_features_arm_and_unreadable(tmp_path):
+    root = _cpuinfo(tmp_path, "processor\t: 0\nFeatures\t: fp asimd asimddp i8mm\n")
+    got = host.cpu_features(root, machine="aarch64")
+    assert got["vnni"] and got["int8_kernels"] == "ARM NEON with dot product and I8MM" and got["flags"] == ["asimd", "asimddp", "i8mm"]
+    got = host.cpu_features(tmp_path / "nowhere", machine="x86_64")
+    assert got["flags"] == [] and "not readable" in got["int8_kernels"]
