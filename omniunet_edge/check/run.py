@@ -48,11 +48,11 @@ from .. import contract
 from ..calibration import Calibration
 from ..contract import ModelInfo, sha256_file
 from ..errors import InputError, ModelError, OmniUnetError, one_line
+from ..memory import peak_rss_mb
 from ..providers import CPU, CUDA, TENSORRT, CUDAConfig, TensorRTConfig, cuda_options, physical_cores, tensorrt_options
 from . import assignment as assign
 from .compare import FrameFigures, compare_frame, percentile, summarise
-from ..memory import peak_rss_mb
-from .host import detect_host, gpu_memory_mb, paper_figure, versions
+from .host import cpu_features, detect_host, gpu_memory_mb, paper_figure, versions
 from ..onnxfile import graph_op_types, metadata
 from .verdict import MIN_AGREEMENT, CheckReport, judge
 
@@ -228,8 +228,6 @@ def run_check(opts: CheckOptions, *, host_root: Path = Path("/")) -> CheckReport
     session_build_ms = (time.perf_counter() - t0) * 1e3
     info, path = seg.info, Path(seg.model_path)
     primary = seg.providers[0]
-    if info.untrained:
-        notes.append("UNTRAINED export (random weights): its maps are meaningless; the numerics are still checked")
 
     # The logits session: same file, same providers and options.
     # onnxruntime < 1.24 (the Jetson's 1.20) lacks the assignment API: profile instead. That
@@ -263,8 +261,6 @@ def run_check(opts: CheckOptions, *, host_root: Path = Path("/")) -> CheckReport
     if opts.frames is not None:
         user, skipped, registered = folder_inputs(seg, Path(opts.frames), opts.frames_limit)
         inputs += user
-        if not user:
-            notes.append(f"none of the frames in {opts.frames} could be used")
 
     names = [c.name for c in info.classes]
     frames: list[FrameFigures] = []
@@ -314,7 +310,7 @@ def run_check(opts: CheckOptions, *, host_root: Path = Path("/")) -> CheckReport
         t0 = time.perf_counter()
         seg.session.run(image, mods)
         times.append((time.perf_counter() - t0) * 1e3)
-    host = detect_host(host_root)
+    host = {**detect_host(host_root), "cpu": cpu_features(host_root)}
     paper = paper_figure(host, seg.size)
     p50 = percentile(times, 50)
     if paper is not None and paper["comparable"] and p50:
@@ -344,14 +340,21 @@ def run_check(opts: CheckOptions, *, host_root: Path = Path("/")) -> CheckReport
             "ids": [f.id for f in held], "mean": mean, "worst": worst}
 
     trt_fp16 = TensorRTConfig().fp16
+    model_dict, ref_dict = _model_dict(path, info), _model_dict(ref_path, ref_info)
+    # The same bytes on the reference's own provider: agreement is 100 % by construction.
+    self_reference = primary == CPU and model_dict["sha256"] == ref_dict["sha256"]
+    frames_given = None if opts.frames is None else {
+        "folder": str(opts.frames), "used": sum(1 for f in frames if f.source == "frames"), "skipped": len(skipped),
+        "first_reason": skipped[0]["reason"] if skipped else None}
     criteria = judge(summary, precision=info.precision, primary=primary,
                      fallback=fb.to_dict() if fb is not None else None, fallback_known=fb is not None,
-                     latency_p99_ms=timing["warm_p99_ms"], budget_ms=opts.budget_ms, trt_fp16=trt_fp16)
+                     latency_p99_ms=timing["warm_p99_ms"], budget_ms=opts.budget_ms, trt_fp16=trt_fp16,
+                     untrained=info.untrained, self_reference=self_reference, frames=frames_given)
     import onnxruntime as ort
 
     return CheckReport(
-        model=_model_dict(path, info),
-        reference={**_model_dict(ref_path, ref_info), "same_file": opts.reference is None, "provider": CPU},
+        model=model_dict,
+        reference={**ref_dict, "same_file": opts.reference is None, "provider": CPU},
         device=opts.device,
         providers={"session": seg.providers, "logits_session": list(under.get_providers()),
                    "available": list(ort.get_available_providers()),

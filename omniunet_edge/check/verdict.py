@@ -1,15 +1,22 @@
 """The criteria, the verdict and the report of ``omniunet-check``.
 
-A model is **fit to fly** when no criterion failed:
+Three verdicts (:data:`FIT`, :data:`NOT_FIT`, :data:`NOT_VERIFIED`), with the CLI's exit
+codes 0, 1 and 3. A model is **fit to fly** when no criterion failed *and* its agreement
+was measured; **not fit** when any criterion failed; **not verified** when none failed but
+the agreement could not be measured: the model under test is the reference file itself on
+the reference's own provider (the CPU), where agreement is 100 % by construction.
 
 ============ ==========================================================================
 criterion    fails when
 ============ ==========================================================================
+trained      the export is marked UNTRAINED (seeded random weights): never fit to fly
 agreement    mean label agreement with the CPU FP32 reference (mean of the per-frame
              agreements, as the export gate computes it) below the precision's threshold:
-             99.9 % FP32, 99.5 % FP16, 99 % INT8 (the export gate's; FP32 is its own
-             reference). Under TensorRT with FP16 on (the default TensorRTConfig), an FP32
-             graph is held to the FP16 threshold: TensorRT runs it in FP16.
+             99.9 % FP32, 99.5 % FP16, 99 % INT8 (the export gate's). Under TensorRT with
+             FP16 on (the default TensorRTConfig), an FP32 graph is held to the FP16
+             threshold: TensorRT runs it in FP16. *Not measured* (never passed) where the
+             model is its own reference on the CPU provider.
+frames       ``--frames`` was given and none of its frames could be used
 finite       any NaN/inf in the model under test's logits or confidence, or in the
              reference's (then the comparison means nothing)
 contract     labels >= the class count or confidence outside [0, 1] on any frame
@@ -35,9 +42,15 @@ from .compare import FrameFigures
 #: thresholds (export/omniunet_export/precision.py MIN_AGREEMENT, 99 % INT8, 99.5 % FP16),
 #: and 99.9 % for an FP32 graph against itself (the export's own verification).
 MIN_AGREEMENT = {"fp32": 0.999, "fp16": 0.995, "int8": 0.99}
-FIT, NOT_FIT = "fit to fly", "not fit"
-PASSED, FAILED, NOT_CHECKED = "passed", "failed", "not checked"
-REPORT_VERSION = 1
+FIT, NOT_FIT, NOT_VERIFIED = "fit to fly", "not fit", "not verified"
+#: The CLI's exit code per verdict (2 is argparse's, for bad arguments).
+EXIT_CODES = {FIT: 0, NOT_FIT: 1, NOT_VERIFIED: 3}
+#: ``NOT_MEASURED``: a criterion the verdict needs that this run could not measure; unlike
+#: ``NOT_CHECKED`` (an optional criterion: no budget, not TensorRT) it withholds ``FIT``.
+PASSED, FAILED, NOT_CHECKED, NOT_MEASURED = "passed", "failed", "not checked", "not measured"
+REPORT_VERSION = 2
+#: Versions :meth:`CheckReport.from_dict` reads (1: before the trained/frames criteria).
+READABLE_VERSIONS = (1, 2)
 TENSORRT = "TensorrtExecutionProvider"
 CPU = "CPUExecutionProvider"
 
@@ -68,15 +81,27 @@ def _pct(x: float) -> str:
 
 
 def judge(summary: dict, *, precision: str, primary: str, fallback: dict | None, fallback_known: bool,
-          latency_p99_ms: float | None, budget_ms: float | None, trt_fp16: bool = True) -> list[Criterion]:
+          latency_p99_ms: float | None, budget_ms: float | None, trt_fp16: bool = True,
+          untrained: bool = False, self_reference: bool = False, frames: dict | None = None) -> list[Criterion]:
     """The criteria from the figures (:func:`compare.summarise`), the fallback
-    (:meth:`assignment.Fallback.to_dict`) and the warm latency."""
-    out = []
+    (:meth:`assignment.Fallback.to_dict`) and the warm latency.
+
+    ``untrained``: the model's metadata marks it UNTRAINED. ``self_reference``: the
+    reference is the model's own file (same SHA-256) and the model runs on the reference's
+    CPU provider, so agreement is not measured. ``frames``: ``{"folder", "used", "skipped",
+    "first_reason"}`` where ``--frames`` was given, else None."""
+    out = [Criterion("trained", FAILED, "UNTRAINED export (seeded random weights): its maps are meaningless, never"
+                     " fit to fly; export a trained checkpoint") if untrained else
+           Criterion("trained", PASSED, "trained weights (not marked UNTRAINED)")]
     held = effective_precision(precision, primary, trt_fp16)
     need = MIN_AGREEMENT[held]
     mean = summary["agreement"]["mean"]
     why = f"{held} threshold" + (" (FP32 graph under TensorRT FP16)" if held != precision else "")
-    if mean is None:
+    if self_reference:
+        out.append(Criterion("agreement", NOT_MEASURED, "not measured: the model is its own reference on the CPU"
+                             " provider, so agreement is 100 % by construction; give --reference FP32.onnx (the"
+                             " export this model came from) or check on the device's provider", mean, need))
+    elif mean is None:
         out.append(Criterion("agreement", FAILED, "no frame was compared", None, need))
     else:
         ok = mean >= need
@@ -125,6 +150,17 @@ def judge(summary: dict, *, precision: str, primary: str, fallback: dict | None,
         out.append(Criterion("latency", PASSED if ok else FAILED,
                              f"warm p99 {latency_p99_ms:.1f} ms {'<=' if ok else 'above'} the budget {budget_ms:g} ms",
                              latency_p99_ms, budget_ms))
+
+    if frames is None:
+        out.append(Criterion("frames", NOT_CHECKED, "no --frames given"))
+    elif not frames["used"]:
+        why = f" (first: {frames['first_reason']})" if frames.get("first_reason") else ""
+        out.append(Criterion("frames", FAILED, f"none of the {frames['skipped']} frames in {frames['folder']} could be"
+                             f" used{why}", 0.0, 1.0))
+    else:
+        skipped = f"; {frames['skipped']} skipped (listed in the report)" if frames["skipped"] else ""
+        out.append(Criterion("frames", PASSED, f"{frames['used']} frames of {frames['folder']} compared{skipped}",
+                             float(frames["used"]), 1.0))
     return out
 
 
@@ -150,11 +186,22 @@ class CheckReport:
 
     @property
     def fit(self) -> bool:
-        return not any(c.failed for c in self.criteria)
+        return self.verdict == FIT
 
     @property
     def verdict(self) -> str:
-        return FIT if self.fit else NOT_FIT
+        if any(c.failed for c in self.criteria):
+            return NOT_FIT
+        return NOT_VERIFIED if self.unmeasured else FIT
+
+    @property
+    def unmeasured(self) -> list[Criterion]:
+        """The criteria the verdict needs that this run could not measure."""
+        return [c for c in self.criteria if c.status == NOT_MEASURED]
+
+    @property
+    def exit_code(self) -> int:
+        return EXIT_CODES[self.verdict]
 
     @property
     def failed(self) -> list[Criterion]:
@@ -163,7 +210,9 @@ class CheckReport:
     def to_dict(self) -> dict:
         return {
             "tool": "omniunet-check", "report_version": REPORT_VERSION, "created": self.created,
-            "verdict": self.verdict, "fit": self.fit, "failed": [f"{c.name}: {c.message}" for c in self.failed],
+            "verdict": self.verdict, "fit": self.fit, "exit_code": self.exit_code,
+            "failed": [f"{c.name}: {c.message}" for c in self.failed],
+            "not_measured": [f"{c.name}: {c.message}" for c in self.unmeasured],
             "criteria": [asdict(c) for c in self.criteria],
             "model": self.model, "reference": self.reference, "device": self.device, "providers": self.providers,
             "node_assignment": self.node_assignment, "summary": self.summary, "timing": self.timing,
@@ -177,8 +226,8 @@ class CheckReport:
 
     @classmethod
     def from_dict(cls, d: dict) -> CheckReport:
-        if d.get("tool") != "omniunet-check" or d.get("report_version") != REPORT_VERSION:
-            raise ValueError(f"not an omniunet-check report of version {REPORT_VERSION}")
+        if d.get("tool") != "omniunet-check" or d.get("report_version") not in READABLE_VERSIONS:
+            raise ValueError(f"not an omniunet-check report of version {' or '.join(map(str, READABLE_VERSIONS))}")
         return cls(model=d["model"], reference=d["reference"], device=d["device"], providers=d["providers"],
                    node_assignment=d["node_assignment"], frames=[FrameFigures.from_dict(f) for f in d["frames"]],
                    summary=d["summary"], timing=d["timing"], memory=d["memory"], host=d["host"],
@@ -223,6 +272,10 @@ class CheckReport:
         if paper:
             vs = f"; p50 is {paper['speedup_p50']:.1f}x faster" if paper.get("speedup_p50") else ""
             lines.append(f"  paper on {paper['title']}: {paper['paper_ms']} ms ({paper['note']}){vs}")
+        cpu = self.host.get("cpu")
+        if cpu:
+            lines.append(f"  measured on {self.providers['session'][0]}, CPU kernels: {cpu['int8_kernels']}"
+                         " (INT8 and BF16 figures are this host's; check on the device that flies the model)")
         gpu = self.memory.get("gpu_mb")
         lines.append(f"  peak RSS {self.memory['peak_rss_mb']:.0f} MB; GPU memory "
                      + (f"{gpu:.0f} MB" if gpu is not None else self.memory.get("gpu_note", "n/a")))
@@ -232,8 +285,10 @@ class CheckReport:
             lines.append(f"  note: {note}")
         for c in self.criteria:
             lines.append(f"  [{c.status}] {c.name}: {c.message}")
-        if self.fit:
+        verdict = self.verdict
+        if verdict == FIT:
             lines.append(f"verdict: {FIT}")
         else:
-            lines.append(f"verdict: {NOT_FIT}: " + "; ".join(f"{c.name}: {c.message}" for c in self.failed))
+            why = self.failed if verdict == NOT_FIT else self.unmeasured
+            lines.append(f"verdict: {verdict}: " + "; ".join(f"{c.name}: {c.message}" for c in why))
         return "\n".join(lines)

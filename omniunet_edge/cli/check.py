@@ -4,7 +4,9 @@
 Runs the model on the chosen provider and a CPU FP32 reference on the same inputs (the
 built-in sample and ``--frames``), compares labels, logits and confidence, reads which
 provider ran which node, times the warm latency, and prints one verdict: ``fit to fly``
-(exit 0) or ``not fit`` with every failed criterion (exit 1). A file that cannot be used
+(exit 0), ``not fit`` with every failed criterion (exit 1), or ``not verified`` (exit 3:
+nothing failed, but the agreement was not measured because the model was its own reference
+on the CPU provider). A file that cannot be used
 (model, reference, frames, calibration, ``--json`` path) is one line on stderr, exit 1;
 argument errors exit 2. What ran here: all of it on the CPU provider (tests/check/); the
 TensorRT and CUDA runs did not (no GPU).
@@ -27,7 +29,9 @@ def build_parser() -> argparse.ArgumentParser:
         description="Check that an exported OmniUnet is fit to fly on this device: the chosen provider against a CPU"
         " FP32 reference on the built-in sample and your frames (label agreement overall and per class, max |dlogit|,"
         " confidence drift, non-finite outputs), the node assignment (TensorRT fallbacks), warm latency and memory."
-        " Exit 0: fit to fly; 1: not fit, or a file that cannot be used; 2: bad arguments.",
+        " Exit 0: fit to fly; 1: not fit (an UNTRAINED model never is), or a file that cannot be used; 2: bad"
+        " arguments; 3: not verified (nothing failed, but the model was its own reference on the CPU provider:"
+        " give --reference FP32.onnx or check on the device's provider).",
     )
     p.add_argument("model", type=Path, metavar="MODEL.onnx", help="the exported model under test")
     add_device(p)
@@ -68,7 +72,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.json is not None:
         lines.insert(-1, f"  report: {args.json}")
     print(lines[-1] if args.quiet else "\n".join(lines))  # the verdict is the last line
-    return 0 if report.fit else 1
+    return report.exit_code
 
 
 if __name__ == "__main__":

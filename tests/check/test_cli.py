@@ -1,5 +1,6 @@
 """``omniunet-check`` end to end on real ONNX Runtime sessions and real exports of the
-reduced architecture (72x104): FP32 on the CPU is fit to fly; FP16 and INT8 against the FP32
+reduced architecture (72x104): FP32 against itself on the CPU is not verified, an untrained
+model is never fit to fly, FP16 against its FP32 export is; FP16 and INT8 against the FP32
 export give the export gate's own agreement figures; a graph that outputs NaN, a latency
 budget it cannot meet and a bad file are refused. The TensorRT and CUDA sessions are not run
 here (no GPU): their provider options are checked as data."""
@@ -91,14 +92,19 @@ def check(capsys, *argv) -> tuple[int, str, str]:
     return rc, out.out, out.err
 
 
-def test_fp32_on_the_cpu_is_fit_to_fly_and_the_report_round_trips(small_onnx, tmp_path, capsys):
+def test_fp32_against_itself_on_the_cpu_is_not_verified_and_the_report_round_trips(small_onnx, tmp_path, capsys):
+    """The model as its own reference on the reference's provider agrees 100 % by
+    construction: the agreement is 'not measured' and the verdict 'not verified' (exit 3)."""
     report = tmp_path / "check.json"
     rc, out, err = check(capsys, small_onnx, "--device", "cpu", "--iterations", "5", "--json", report)
-    assert rc == 0, out + err
-    assert out.splitlines()[-1] == "verdict: fit to fly" and out.splitlines()[-2] == f"  report: {report}"
+    assert rc == 3, out + err
+    last = out.splitlines()[-1]
+    assert last.startswith("verdict: not verified: agreement: not measured: the model is its own reference")
+    assert out.splitlines()[-2] == f"  report: {report}"
     text = report.read_text()
     d = json.loads(text)
-    assert d["verdict"] == "fit to fly" and d["fit"] and d["failed"] == []
+    assert d["verdict"] == "not verified" and not d["fit"] and d["exit_code"] == 3 and d["failed"] == []
+    assert len(d["not_measured"]) == 1 and d["not_measured"][0].startswith("agreement: not measured")
     assert d["summary"]["agreement"]["mean"] == 1.0 and d["summary"]["max_dlogit"] == 0.0
     assert [f["id"] for f in d["frames"]] == [f"synthetic-{s}" for s in SAMPLE_SEEDS]
     assert d["providers"]["session"] == [CPU] and d["reference"]["same_file"]
@@ -106,23 +112,52 @@ def test_fp32_on_the_cpu_is_fit_to_fly_and_the_report_round_trips(small_onnx, tm
     assert d["node_assignment"]["counts"][CPU] > 100 and d["node_assignment"]["fallback"]["nodes"] == 0
     assert d["timing"]["iterations"] == 5 and 0 < d["timing"]["warm_p50_ms"] <= d["timing"]["warm_p99_ms"]
     assert d["memory"]["peak_rss_mb"] > 0 and d["versions"]["onnxruntime"] and "cpu_model" in d["host"]
+    assert isinstance(d["host"]["cpu"]["vnni"], bool) and d["host"]["cpu"]["int8_kernels"] in out
     assert {c["name"]: c["status"] for c in d["criteria"]} == {
-        "agreement": "passed", "finite": "passed", "contract": "passed", "fallback": "not checked",
-        "latency": "not checked"}
+        "trained": "passed", "agreement": "not measured", "finite": "passed", "contract": "passed",
+        "fallback": "not checked", "latency": "not checked", "frames": "not checked"}
     back = CheckReport.from_json(text)
-    assert back.to_dict() == d and back.fit
+    assert back.to_dict() == d and back.verdict == "not verified"
     printed = out.splitlines()
     assert back.format().splitlines() == printed[:-2] + printed[-1:]  # the printed summary is the report's
 
 
-def test_the_console_script(small_onnx):
-    """The installed entry point, as a user runs it."""
+def test_a_byte_identical_copy_as_reference_is_not_a_measurement(small_onnx, tmp_path, capsys):
+    copy = tmp_path / "copy.onnx"
+    copy.write_bytes(small_onnx.read_bytes())
+    rc, out, err = check(capsys, small_onnx, "--device", "cpu", "--reference", copy, "--iterations", "1", "-q")
+    assert rc == 3 and out.startswith("verdict: not verified: agreement: not measured"), out + err
+
+
+def test_an_untrained_model_is_never_fit_to_fly(tmp_path, small_config, capsys):
+    from omniunet_export.exporter import export_onnx
+
+    h, w = SMALL_SIZE
+    untrained = export_onnx(None, tmp_path / "untrained.onnx", untrained=True, untrained_config=small_config,
+                            height=h, width=w, verify=False)
+    report = tmp_path / "r.json"
+    rc, out, err = check(capsys, untrained, "--device", "cpu", "--iterations", "1", "--json", report)
+    assert rc == 1, out + err
+    last = out.splitlines()[-1]
+    assert last.startswith("verdict: not fit: trained: UNTRAINED export") and "never fit to fly" in last
+    d = json.loads(report.read_text())
+    assert d["model"]["untrained"] and d["criteria"][0] == {
+        "name": "trained", "status": "failed", "message": d["criteria"][0]["message"], "value": None,
+        "threshold": None}
+    assert "UNTRAINED" in out.splitlines()[0]
+
+
+def test_the_console_script(lowered, small_onnx):
+    """The installed entry point, as a user runs it: an FP16 export against its FP32 one."""
     exe = Path(sys.executable).parent / "omniunet-check"
     if not exe.exists():
         pytest.skip("omniunet-check is not installed in this environment (pip install -e .)")
-    proc = subprocess.run([str(exe), str(small_onnx), "--device", "cpu", "--iterations", "2", "-q"],
-                          capture_output=True, text=True, timeout=300)
+    proc = subprocess.run([str(exe), str(lowered["fp16"][0]), "--device", "cpu", "--reference", str(small_onnx),
+                           "--iterations", "2", "-q"], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0 and proc.stdout == "verdict: fit to fly\n", proc.stdout + proc.stderr
+    proc = subprocess.run([str(exe), str(small_onnx), "--device", "cpu", "--iterations", "1", "-q"],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 3 and proc.stdout.startswith("verdict: not verified:"), proc.stdout + proc.stderr
 
 
 def test_runs_on_the_runtime_install(lowered, small_onnx):
@@ -224,9 +259,31 @@ def test_users_frames_baseprod_layout_and_the_gates_quarter(small_onnx, tmp_path
     quarter = d["summary"]["gate_comparable_frames"]
     assert quarter["ids"] == ["3"] and abs(quarter["mean"] - gate.mean) <= 0.001
     assert set(d["summary"]["agreement_by_source"]) == {"sample", "frames"}
-    rc, out, err = check(capsys, small_onnx, "--device", "cpu", "--frames", root, "--frames-limit", "2",
+    crit = {c["name"]: c for c in d["criteria"]}
+    assert crit["frames"]["status"] == "passed" and "4 frames of" in crit["frames"]["message"]
+    assert "1 skipped" in crit["frames"]["message"]
+    rc, out, err = check(capsys, q, "--device", "cpu", "--reference", small_onnx, "--frames", root,
+                         "--frames-limit", "2", "--iterations", "1", "-q")
+    assert "frames" not in out  # two usable frames: the frames criterion holds
+
+
+def test_frames_where_no_frame_can_be_used_are_not_fit(lowered, small_onnx, tmp_path, capsys):
+    """--frames with nothing usable is a failed criterion, not a note, even where every other
+    criterion holds (an FP16 export against its FP32 one: fit without --frames)."""
+    root = tmp_path / "bad"
+    for d in ("imgs", "depths", "thermals"):
+        (root / d).mkdir(parents=True)
+    for k in range(2):
+        cv2.imwrite(str(root / "imgs" / f"{k}.png"), np.zeros((10, 10, 3), np.uint8))
+        np.savetxt(root / "depths" / f"{k}d.csv", np.ones((10, 10)), delimiter=",")
+        np.savetxt(root / "thermals" / f"{k}t.csv", np.ones((10, 10)), delimiter=",")
+    fp16 = lowered["fp16"][0]
+    rc, out, err = check(capsys, fp16, "--device", "cpu", "--reference", small_onnx, "--iterations", "1", "-q")
+    assert rc == 0 and out == "verdict: fit to fly\n", out + err
+    rc, out, err = check(capsys, fp16, "--device", "cpu", "--reference", small_onnx, "--frames", root,
                          "--iterations", "1", "-q")
-    assert rc == 0 and out == "verdict: fit to fly\n"
+    assert rc == 1, out + err
+    assert out.startswith(f"verdict: not fit: frames: none of the 2 frames in {root} could be used (first: RGB frame")
 
 
 def test_users_frames_raw_layout(small_onnx, tmp_path, capsys):
@@ -241,7 +298,7 @@ def test_users_frames_raw_layout(small_onnx, tmp_path, capsys):
     report = tmp_path / "r.json"
     rc, out, err = check(capsys, small_onnx, "--device", "cpu", "--frames", root, "--iterations", "1",
                          "--json", report)
-    assert rc == 0, out + err
+    assert rc == 3, out + err  # its own reference: not verified, and nothing failed
     d = json.loads(report.read_text())
     assert [f["id"] for f in d["frames"] if f["source"] == "frames"] == ["f0", "f1"]
     assert "gate_comparable_frames" not in d["summary"]  # raw frames: the gate takes BASEPROD folders only
@@ -306,7 +363,8 @@ def test_on_a_fake_jetson_host_the_papers_figure_is_named(small_onnx, tmp_path):
     (tmp_path / "proc" / "device-tree").mkdir(parents=True)
     (tmp_path / "proc" / "device-tree" / "model").write_bytes(b"NVIDIA Jetson Orin Nano Developer Kit\x00")
     r = run_check(CheckOptions(model=small_onnx, device="cpu", iterations=1), host_root=tmp_path)
-    assert r.fit and r.host["jetson_model"] == "NVIDIA Jetson Orin Nano Developer Kit"
+    assert r.verdict == "not verified" and not r.failed
+    assert r.host["jetson_model"] == "NVIDIA Jetson Orin Nano Developer Kit"
     paper = r.timing["paper"]
     assert paper["paper_ms"] == 673.0 and not paper["comparable"] and "speedup_p50" not in paper
     assert "paper on NVIDIA Jetson Orin Nano 8 GB: 673.0 ms" in r.format()

@@ -13,6 +13,8 @@ from omniunet_edge.check.verdict import (
     MIN_AGREEMENT,
     NOT_CHECKED,
     NOT_FIT,
+    NOT_MEASURED,
+    NOT_VERIFIED,
     PASSED,
     CheckReport,
     effective_precision,
@@ -108,3 +110,33 @@ def test_verdict_and_round_trip():
         assert back == r and back.to_dict() == d
     with pytest.raises(ValueError, match="not an omniunet-check report"):
         CheckReport.from_dict({"tool": "other"})
+
+
+def test_self_reference_untrained_and_unusable_frames():
+    """The three ways a check used to say 'fit to fly' without meaning it."""
+    own = report(list(crits(self_reference=True).values()))
+    assert own.verdict == NOT_VERIFIED and not own.fit and own.exit_code == 3 and not own.failed
+    agreement = [c for c in own.criteria if c.name == "agreement"][0]
+    assert agreement.status == NOT_MEASURED and "--reference" in agreement.message
+    assert own.format().splitlines()[-1].startswith(f"verdict: {NOT_VERIFIED}: agreement: not measured")
+    back = CheckReport.from_json(own.to_json())
+    assert back.verdict == NOT_VERIFIED and back.to_dict()["not_measured"] == own.to_dict()["not_measured"]
+    untrained = report(list(crits(untrained=True, self_reference=True).values()))
+    assert untrained.verdict == NOT_FIT and untrained.exit_code == 1 and untrained.failed[0].name == "trained"
+    none = crits(frames={"folder": "/data/f", "used": 0, "skipped": 3, "first_reason": "RGB frame must be ..."})
+    assert none["frames"].status == FAILED
+    assert none["frames"].message == "none of the 3 frames in /data/f could be used (first: RGB frame must be ...)"
+    some = crits(frames={"folder": "/data/f", "used": 2, "skipped": 1, "first_reason": "x"})["frames"]
+    assert some.status == PASSED and some.message == "2 frames of /data/f compared; 1 skipped (listed in the report)"
+    assert crits()["frames"].status == NOT_CHECKED and crits()["trained"].status == PASSED
+    assert report(list(crits().values())).exit_code == 0
+
+
+def test_version_1_reports_still_read():
+    r = report(list(crits().values()))
+    d = json.loads(r.to_json())
+    d["report_version"] = 1
+    assert CheckReport.from_dict(d).verdict == FIT
+    d["report_version"] = 99
+    with pytest.raises(ValueError, match="version 1 or 2"):
+        CheckReport.from_dict(d)
