@@ -15,6 +15,7 @@ from __future__ import annotations
 import itertools
 import logging
 import os
+import stat
 import time
 import warnings
 from collections.abc import Mapping, Sequence
@@ -199,6 +200,48 @@ def _resolve_classes(classes: str | Path | Sequence[TerrainClass] | None, n_clas
     return table
 
 
+def check_out_path(out_path: str | Path, checkpoint: str | Path | None = None,
+                   int8_frames: str | Path | None = None) -> Path:
+    """Refuse, before any slow work, an output the export could not complete or that would
+    overwrite its own input: not ``.onnx``; an existing folder, FIFO, device or socket (also
+    through a symlink); the checkpoint itself; a path inside the ``int8_frames`` folder; a
+    folder that cannot be made or written. A missing parent folder is made later.
+
+    Raises:
+        ExportError: one line naming the path and the reason.
+    """
+    out = Path(out_path)
+    if out.suffix.lower() != ".onnx":
+        raise ExportError(f"output {out}: the exported model must end in .onnx, got {out.suffix or '(none)'}")
+    real = Path(os.path.realpath(out))
+    try:
+        st = real.stat()
+    except FileNotFoundError:
+        st = None
+    except NotADirectoryError:
+        raise ExportError(f"output {out}: {real.parent} is not a folder") from None
+    except OSError as exc:
+        raise ExportError(f"output {out}: {exc.strerror or exc}") from None
+    if st is not None and not stat.S_ISREG(st.st_mode):
+        kind = "a folder" if stat.S_ISDIR(st.st_mode) else "not a regular file"
+        raise ExportError(f"output {out} exists and is {kind}")
+    if checkpoint is not None and os.path.realpath(checkpoint) == str(real):
+        raise ExportError(f"output {out} is the checkpoint itself: refusing to overwrite the input")
+    if int8_frames is not None:
+        frames = Path(os.path.realpath(int8_frames))
+        if real == frames or frames in real.parents:
+            raise ExportError(f"output {out} is inside the --int8-frames folder {int8_frames}: refusing to write"
+                              " into the input")
+    folder = real.parent
+    while not folder.exists():
+        folder = folder.parent
+    if not folder.is_dir():
+        raise ExportError(f"output {out}: {folder} is not a folder")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise ExportError(f"output {out}: folder {folder} is not writable")
+    return out
+
+
 def export_onnx(
     checkpoint: str | Path | Mapping[str, object] | None,
     out_path: str | Path,
@@ -259,7 +302,8 @@ def export_onnx(
 
     Raises:
         CheckpointError: the checkpoint cannot be loaded.
-        ExportError: export, graph check or verification failed.
+        ExportError: an output that cannot be written or would overwrite an input
+            (:func:`check_out_path`), or export, graph check or verification failed.
     """
     if calibration is not None:
         warnings.warn("export_onnx(calibration=...) is deprecated; use int8_frames=...", DeprecationWarning,
@@ -271,6 +315,7 @@ def export_onnx(
         raise ExportError(f"input size must be positive, got {height}x{width}")
     if precision not in contract.PRECISIONS:
         raise ExportError(f"precision must be one of {contract.PRECISIONS}, got {precision!r}")
+    check_out_path(out_path, checkpoint if isinstance(checkpoint, (str, Path)) else None, int8_frames)
     if untrained:
         if checkpoint is not None:
             raise ExportError("give either a checkpoint or untrained=True, not both")

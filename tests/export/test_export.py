@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 
@@ -265,3 +266,42 @@ def test_architecture_name():
     assert architecture_name(OmniUnetConfig(**SMALL_ARCHITECTURE)) == "small"
     assert architecture_name(OmniUnetConfig(embed_dim=32)) == "custom"
     assert architecture_name(OmniUnetConfig(n_classes=5)) == "published"  # the classes are not the architecture
+
+
+def _bad_outputs(tmp_path):
+    ckpt = tmp_path / "model.pt"
+    ckpt.write_bytes(b"never read")
+    (tmp_path / "folder.onnx").mkdir()
+    os.mkfifo(tmp_path / "fifo.onnx")
+    (tmp_path / "to_folder.onnx").symlink_to(tmp_path / "folder.onnx")
+    frames = tmp_path / "frames"
+    (frames / "imgs").mkdir(parents=True)
+    (tmp_path / "ckpt_link.onnx").symlink_to(ckpt)
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o500)
+    (tmp_path / "file").write_text("x")
+    return ckpt, frames, [
+        (tmp_path / "model.pt", "must end in .onnx"),
+        (tmp_path / "folder.onnx", "exists and is a folder"),
+        (tmp_path / "fifo.onnx", "exists and is not a regular file"),
+        (tmp_path / "to_folder.onnx", "exists and is a folder"),
+        (tmp_path / "ckpt_link.onnx", "is the checkpoint itself"),
+        (frames / "imgs" / "m.onnx", "inside the --int8-frames folder"),
+        (tmp_path / "file" / "m.onnx", "is not a folder"),
+    ] + ([] if os.geteuid() == 0 else [(ro / "m.onnx", "is not writable")])
+
+
+def test_outputs_that_cannot_be_written_or_overwrite_an_input_are_refused_first(tmp_path, capsys, monkeypatch):
+    """Before the checkpoint is read (it is not even a checkpoint here) and before any export
+    work: one line, exit 1, the input untouched."""
+    ckpt, frames, cases = _bad_outputs(tmp_path)
+    monkeypatch.setattr(exporter, "load_checkpoint", lambda *a, **k: pytest.fail("read the checkpoint first"))
+    for out, says in cases:
+        rc = cli.main([str(ckpt), "-o", str(out), "--precision", "int8", "--int8-frames", str(frames)])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert rc == 1 and len(err) == 1 and says in err[0], (out, err)
+        with pytest.raises(ExportError, match=says.replace("-", r"\-")):
+            exporter.check_out_path(out, ckpt, frames)
+    assert ckpt.read_bytes() == b"never read" and (tmp_path / "fifo.onnx").is_fifo()
+    assert exporter.check_out_path(tmp_path / "new" / "deeper" / "m.onnx", ckpt, frames).name == "m.onnx"
