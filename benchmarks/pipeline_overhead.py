@@ -18,7 +18,7 @@ import time
 import numpy as np
 
 from omniunet_edge.calibration import MARTA
-from omniunet_edge.cache import ensure_untrained_model
+from omniunet_edge.cli.common import default_model
 from omniunet_edge.registration import Registrar
 from omniunet_edge.sample import synthetic_scene
 from omniunet_edge.segmenter import Segmenter
@@ -48,7 +48,7 @@ def main() -> None:
     p.add_argument("--model", help="exported .onnx at 720x900 (default: the cached untrained export)")
     p.add_argument("--pairs", type=int, default=5)
     args = p.parse_args()
-    model = args.model or str(ensure_untrained_model())
+    model = args.model or str(default_model())
     scene = synthetic_scene(MARTA)
 
     reg = Registrar(MARTA)

@@ -1,9 +1,10 @@
 """The per-user cache: cached untrained exports, TensorRT engines and OpenVINO's compiled models.
 
-The one owner of the cache paths. ``$OMNIUNET_CACHE`` moves the whole cache; otherwise it
-is ``$XDG_CACHE_HOME/omniunet-edge`` or ``~/.cache/omniunet-edge``. Each untrained export is
-about 420 MB at 720x900; delete ``models/`` (or the whole folder) to reclaim the space: it
-is rebuilt on next use.
+The one owner of the cache paths; it only finds files: the CLIs that ask for the untrained
+default model make it (:func:`omniunet_edge.cli.common.default_model`). ``$OMNIUNET_CACHE``
+moves the whole cache; otherwise it is ``$XDG_CACHE_HOME/omniunet-edge`` or
+``~/.cache/omniunet-edge``. Each untrained export is about 420 MB at 720x900; delete
+``models/`` (or the whole folder) to reclaim the space: it is rebuilt on next use.
 """
 
 from __future__ import annotations
@@ -13,7 +14,6 @@ import os
 from pathlib import Path
 
 from .contract import DEFAULT_HEIGHT, DEFAULT_WIDTH
-from .errors import ModelError
 
 log = logging.getLogger(__name__)
 
@@ -76,25 +76,3 @@ def warn_if_large(folder: Path | None = None, limit: int = CACHE_WARN_BYTES) -> 
                     " an untrained export is rebuilt on next use", folder, size / 1e9, folder)
         return True
     return False
-
-
-def ensure_untrained_model(height: int = DEFAULT_HEIGHT, width: int = DEFAULT_WIDTH) -> Path:
-    """The cached untrained export of the published architecture, made on first use
-    through the exporter.
-
-    Raises:
-        ModelError: not cached and the export extra (torch) is not installed.
-    """
-    path = untrained_model_path(height, width)
-    if path.is_file():
-        return path
-    try:
-        from omniunet_export.exporter import export_onnx  # torch: only when needed
-    except ImportError as exc:
-        raise ModelError(
-            f"no --model given and no cached untrained model at {path}; making one needs the export"
-            f" extra: pip install '.[export]' in the omniunet-edge checkout ({exc})"
-        ) from None
-    log.warning("no --model: exporting the UNTRAINED published architecture to %s (once; ~1 min)", path)
-    warn_if_large()
-    return export_onnx(None, path, height=height, width=width, untrained=True)

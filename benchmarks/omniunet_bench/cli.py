@@ -56,10 +56,10 @@ def resolve_model(args: argparse.Namespace) -> Path:
         if args.checkpoint is not None:
             _check_exported_from(args.model, args.checkpoint)
         return args.model
-    from omniunet_edge.cache import ensure_untrained_model
-
     if args.checkpoint is None:
-        return ensure_untrained_model(args.height, args.width)
+        from omniunet_edge.cli.common import default_model
+
+        return default_model(args.height, args.width)
     from omniunet_edge.cache import checkpoint_model_path
     from omniunet_edge.contract import sha256_file
     from omniunet_export.exporter import export_onnx

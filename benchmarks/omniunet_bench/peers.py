@@ -19,6 +19,10 @@ import time
 import traceback
 from dataclasses import dataclass
 
+from omniunet_edge.memory import peak_rss_mb
+
+from .worker_loop import serve
+
 #: name -> (title, OpenVINO compile properties). The default hint is what a user gets with no
 #: work: bf16 inference on CPUs with AVX-512 BF16 or AMX, f32 elsewhere.
 PEERS = {
@@ -76,10 +80,6 @@ def peer_worker(conn, model_path: str, name: str, image, modalities, threads: in
     except Exception:
         conn.send(("error", traceback.format_exc()))
         return
-    from omniunet_edge.memory import peak_rss_mb
-
-    from .workers import _serve
-
     def run() -> float:
         t = time.perf_counter()
         request.infer(feeds)
@@ -88,7 +88,7 @@ def peer_worker(conn, model_path: str, name: str, image, modalities, threads: in
     def labels():
         return request.infer(feeds)[labels_out]
 
-    _serve(conn, {"run": run, "labels": labels, "info": lambda: {"peak_rss_mb": peak_rss_mb()}})
+    serve(conn, {"run": run, "labels": labels, "info": lambda: {"peak_rss_mb": peak_rss_mb()}})
 
 
 def _runtime_peer(conn, model_path: str, image, modalities, threads: int) -> None:
@@ -105,14 +105,10 @@ def _runtime_peer(conn, model_path: str, image, modalities, threads: int) -> Non
     except Exception:
         conn.send(("error", traceback.format_exc()))
         return
-    from omniunet_edge.memory import peak_rss_mb
-
-    from .workers import _serve
-
     def run() -> float:
         t = time.perf_counter()
         session.run(image, modalities)
         return (time.perf_counter() - t) * 1e3
 
-    _serve(conn, {"run": run, "labels": lambda: session.run(image, modalities)[0],
+    serve(conn, {"run": run, "labels": lambda: session.run(image, modalities)[0],
                   "info": lambda: {"peak_rss_mb": peak_rss_mb()}})

@@ -1,5 +1,8 @@
 """Device profiles: peak figures from NVIDIA's published specifications (data files in
-``profiles/``), and the host CPU's own peak, measured when it runs."""
+``profiles/``), and the host CPU's own peak, measured when it runs. A device the paper timed
+(the Orin Nano, the RTX 2070) takes its name, how it is recognised and the paper's figure
+from the runtime's :func:`omniunet_edge.check.host.paper_devices` (``omniunet_edge/data/paper.json``),
+their one owner; its file here holds only the hardware."""
 
 from __future__ import annotations
 
@@ -9,6 +12,8 @@ from dataclasses import dataclass, field
 from importlib import resources
 
 import numpy as np
+
+from omniunet_edge.check.host import paper_devices
 
 PROFILE_NAMES = ("orin", "rtx2070", "cpu")
 
@@ -59,10 +64,15 @@ class Profile:
 
 
 def load_profile(name: str) -> Profile:
-    """The profile data file ``profiles/<name>.json``."""
+    """The profile data file ``profiles/<name>.json``, with the paper's entry for the device
+    where the paper timed it."""
     if name not in PROFILE_NAMES:
         raise BenchError(f"unknown device profile {name!r}; known: {', '.join(PROFILE_NAMES)}")
-    d = json.loads(resources.files(__package__).joinpath("profiles", f"{name}.json").read_text())
+    hardware = json.loads(resources.files(__package__).joinpath("profiles", f"{name}.json").read_text())
+    paper = paper_devices().get(name, {})
+    twice = sorted(set(paper) & set(hardware))
+    assert not twice, f"profiles/{name}.json repeats the paper's {twice}"  # one owner each
+    d = {**paper, **hardware}
     modes = {
         k: Mode(
             name=k,

@@ -30,9 +30,10 @@ from pathlib import Path
 
 import numpy as np
 
+from omniunet_edge.memory import peak_rss_mb
+
 from .host import Host
 from .profiles import BenchError
-from .workers import _peak_rss_mb
 
 RATE_SCHEMA = "omniunet-bench-rate/1"
 RATE_RESULTS = Path(__file__).resolve().parent.parent / "results" / "rate"
@@ -210,7 +211,7 @@ def run_rate(seg, rate_hz: float, duration_s: float, host: Host, argv: list[str]
         command=("omniunet-bench", *argv), host=host, model=str(seg.model_path), size=tuple(seg.size),
         precision=seg.info.precision, path=where, providers=tuple(seg.providers), rate_hz=float(rate_hz),
         duration_s=float(duration_s), cpu_percent=100.0 * used / wall / (os.cpu_count() or 1),
-        peak_rss_mb=_peak_rss_mb(), **summarize_rate(run),
+        peak_rss_mb=peak_rss_mb(), **summarize_rate(run),
     )
 
 

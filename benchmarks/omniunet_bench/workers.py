@@ -19,21 +19,13 @@ from pathlib import Path
 from typing import Any
 
 from omniunet_edge.memory import peak_rss_mb
+from omniunet_edge.providers import physical_cores
 
+from .peers import peer_worker
 from .profiles import BenchError
+from .worker_loop import serve
 
 log = logging.getLogger(__name__)
-
-def _serve(conn, handlers: dict[str, Any]) -> None:
-    while True:
-        cmd = conn.recv()
-        if cmd == "quit":
-            conn.send(("ok", None))
-            return
-        try:
-            conn.send(("ok", handlers[cmd]()))
-        except Exception:  # reported to the parent, which raises
-            conn.send(("error", traceback.format_exc()))
 
 
 def ours_worker(conn, model_path: str, device: str, pipeline: bool, rig: dict | None = None) -> None:
@@ -85,7 +77,7 @@ def ours_worker(conn, model_path: str, device: str, pipeline: bool, rig: dict | 
     def labels():
         return session.run(image, modalities)[0]
 
-    _serve(conn, {"run": run, "pipeline": run_pipeline, "info": info, "input": lambda: (image, modalities),
+    serve(conn, {"run": run, "pipeline": run_pipeline, "info": info, "input": lambda: (image, modalities),
                   "labels": labels})
 
 
@@ -98,7 +90,6 @@ def torch_worker(conn, model_path: str, checkpoint: str | None, extra_modality: 
         from omniunet_edge.contract import ModelInfo
         from omniunet_export.checkpoint import load_checkpoint
         from omniunet_export.exporter import config_from_metadata, untrained_model
-        from omniunet_edge.providers import physical_cores
         from omniunet_export.reference import rule_input
 
         meta = ort.InferenceSession(model_path, providers=["CPUExecutionProvider"]).get_modelmeta().custom_metadata_map
@@ -129,7 +120,7 @@ def torch_worker(conn, model_path: str, checkpoint: str | None, extra_modality: 
         gpu = torch.cuda.max_memory_allocated() / 2**20 if dev.type == "cuda" else None
         return {"peak_rss_mb": peak_rss_mb(), "gpu_peak_mb": gpu, "device": str(dev)}
 
-    _serve(conn, {"run": run, "info": info_})
+    serve(conn, {"run": run, "info": info_})
 
 
 @dataclass
@@ -186,10 +177,6 @@ def start_ours(model: Path, device: str, pipeline: bool, rig: dict | None = None
 
 
 def start_peer(model: Path, name: str, image, modalities) -> Worker:
-    from omniunet_edge.providers import physical_cores
-
-    from .peers import peer_worker
-
     return Worker.start(name, peer_worker, str(model), name, image, modalities, physical_cores())
 
 

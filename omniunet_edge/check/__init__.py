@@ -16,7 +16,8 @@ module          what
 ``compare``     per-frame figures (agreement, per class, max |dlogit|, drift, non-finite)
 ``assignment``  provider per node from ONNX Runtime's assignment API or profiling trace;
                 the TensorRT fallback
-``host``        host, versions, the paper's 673 ms (Orin) / 137.5 ms (RTX 2070), memory
+``host``        the host (the project's one reader), versions, the paper's 673 ms (Orin) /
+                137.5 ms (RTX 2070) from ``data/paper.json``, memory
 ``verdict``     the criteria and thresholds, the verdict, the JSON report
 =============== =====================================================================
 

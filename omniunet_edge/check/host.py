@@ -1,36 +1,78 @@
-"""The machine the check runs on: host, versions, the paper's figure for it, memory.
+"""The machine this runs on: host, versions, the paper's figure for it, memory. The one
+host reader of the project: the benchmarks build on it (``omniunet_bench.host``).
 
 The paper's figures (PyTorch eager, 720x900): 673 ms a frame on a Jetson Orin Nano (15 W),
-137.5 ms on an RTX 2070. They are taken from the benchmark package's device profiles
-(``omniunet_bench.profiles``) where it is installed, else from :data:`PAPER` (the same
-figures; the runtime install on a Jetson has no benchmark package). The host is detected by
-``omniunet_bench.host.detect_host`` where installed, else by the small reader here: the
-device-tree model (``/proc/device-tree/model``) and ``nvidia-smi``'s GPU name.
+137.5 ms on an RTX 2070, with the devices' names and how each is recognised, are package
+data, ``omniunet_edge/data/paper.json`` (:func:`paper_devices`); the benchmark's device
+profiles take them from there. The host is read from the device-tree model
+(``/proc/device-tree/model``), ``/proc/cpuinfo``, a Jetson's nvpmodel status and GPU devfreq,
+and ``nvidia-smi``'s GPU name (:func:`read_host`).
 
 Every reader takes its source as an argument (a root folder, nvidia-smi's text), so the
 tests run them on fake data. What ran here: the readers on this CPU-only machine and on fake
-Jetson, RTX 2070 and nvidia-smi data (tests/check/test_host.py). NOT RUN HERE: nvidia-smi
-itself and a real Jetson device tree.
+Jetson, RTX 2070 and nvidia-smi data (tests/check/test_host.py, tests/bench/test_bench.py).
+NOT RUN HERE: nvidia-smi itself and a real Jetson device tree.
 """
 
 from __future__ import annotations
 
+import functools
+import json
 import os
 import platform
 import shutil
 import subprocess
 from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from importlib import resources
 from pathlib import Path
 
-#: The paper's figures by profile name: title, device match, ms per frame (PyTorch eager,
-#: 720x900 RGB-D-T, batch 1). The same as benchmarks/omniunet_bench/profiles/*.json.
-PAPER = {
-    "orin": {"title": "NVIDIA Jetson Orin Nano 8 GB", "kind": "jetson", "match": ["Orin Nano"], "paper_ms": 673.0},
-    "rtx2070": {"title": "NVIDIA GeForce RTX 2070 (8 GB)", "kind": "discrete-gpu", "match": ["RTX 2070"],
-                "paper_ms": 137.5},
-}
-#: The input size the paper's figures are for.
-PAPER_SIZE = (720, 900)
+
+@functools.cache
+def _paper() -> dict:
+    return json.loads(resources.files("omniunet_edge").joinpath("data", "paper.json").read_text())
+
+
+def paper_devices() -> dict[str, dict]:
+    """The paper's devices by profile name: ``title``, ``kind`` (``jetson``, ``discrete-gpu``),
+    ``match`` (substrings of the device-tree model or GPU name, keyed by which), ``paper_ms``
+    (PyTorch eager, 720x900 RGB-D-T, batch 1) and ``paper_note`` (how the paper timed it).
+    A fresh copy each call."""
+    return json.loads(json.dumps(_paper()["devices"]))
+
+
+def paper_size() -> tuple[int, int]:
+    """The input size (height, width) the paper's figures are for."""
+    h, w = _paper()["input_size"]
+    return int(h), int(w)
+
+
+@dataclass(frozen=True)
+class Host:
+    """This machine, as the check's report and the benchmark's records name it."""
+
+    cpu_model: str
+    cpu_count: int
+    jetson_model: str | None = None
+    power_mode: str | None = None
+    clocks_locked: bool | None = None
+    gpu_name: str | None = None
+
+    @property
+    def name(self) -> str:
+        """The host as records and tables name it: the Jetson, else the GPU, else the CPU."""
+        return self.jetson_model or self.gpu_name or self.cpu_model
+
+    def describe(self) -> str:
+        parts = [self.jetson_model or self.gpu_name or "no GPU", f"CPU {self.cpu_model} ({self.cpu_count} cores)"]
+        if self.power_mode:
+            parts.append(f"power mode {self.power_mode}")
+        if self.clocks_locked is not None:
+            parts.append("clocks locked" if self.clocks_locked else "clocks not locked")
+        return ", ".join(parts)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
 
 
 def _read(path: Path) -> str | None:
@@ -59,38 +101,87 @@ def gpu_name_from_smi(text: str | None) -> str | None:
     return lines[0] if lines else None
 
 
-def _own_detect(root: Path, gpu_name: str | None) -> dict:
+def cpu_model(root: Path) -> tuple[str, int]:
+    """(model name, logical CPUs) from ``/proc/cpuinfo``; an ARM CPU without a model name is
+    named by its part number."""
+    text = _read(root / "proc/cpuinfo") or ""
+    names = [line.split(":", 1)[1].strip() for line in text.splitlines() if line.lower().startswith("model name")]
+    count = sum(1 for line in text.splitlines() if line.startswith("processor"))
+    if names:
+        return names[0], count or len(names)
+    parts = [line.split(":", 1)[1].strip() for line in text.splitlines() if line.startswith("CPU part")]
+    return (f"ARM CPU part {parts[0]}" if parts else "unknown CPU"), count
+
+
+def jetson_power_mode(root: Path) -> str | None:
+    """The nvpmodel mode name: the id in /var/lib/nvpmodel/status looked up in /etc/nvpmodel.conf."""
+    status = _read(root / "var/lib/nvpmodel/status")
+    if not status or "pmode:" not in status:
+        return None
+    mode_id = int(status.split("pmode:", 1)[1].split()[0])
+    conf = _read(root / "etc/nvpmodel.conf") or ""
+    for line in conf.splitlines():
+        line = line.strip()
+        if line.startswith("< POWER_MODEL") and f"ID={mode_id} " in line + " ":
+            for token in line.strip("<> ").split():
+                if token.startswith("NAME="):
+                    return token[len("NAME="):]
+    return f"mode {mode_id}"
+
+
+def gpu_clocks_locked(root: Path) -> bool | None:
+    """True when the GPU's devfreq minimum equals its maximum (jetson_clocks)."""
+    base = root / "sys/class/devfreq"
+    if not base.is_dir():
+        return None
+    for d in sorted(base.iterdir()):
+        if "gpu" in d.name or "ga10b" in d.name or "gv11b" in d.name:
+            lo, hi = _read(d / "min_freq"), _read(d / "max_freq")
+            if lo and hi:
+                return lo == hi
+    return None
+
+
+def smi_gpu_name() -> str | None:
+    """The first GPU's name by nvidia-smi; None without one. NOT RUN HERE."""
+    return gpu_name_from_smi(nvidia_smi("--query-gpu=name", "--format=csv,noheader"))
+
+
+def read_host(root: Path = Path("/"), gpu_name: str | None | Callable[[], str | None] = None) -> Host:
+    """This machine (or the fake tree under ``root``).
+
+    ``gpu_name``: the GPU's name, or a callable that queries it (default: nvidia-smi); asked
+    only off a Jetson, whose GPU the device tree names. An empty name means no GPU."""
     model = _read(root / "proc/device-tree/model")
     jetson = model if model and "jetson" in model.lower() else None
-    cpuinfo = _read(root / "proc/cpuinfo") or ""
-    names = [line.split(":", 1)[1].strip() for line in cpuinfo.splitlines() if line.lower().startswith("model name")]
-    return {"cpu_model": names[0] if names else platform.processor() or "unknown CPU",
-            "cpu_count": sum(1 for line in cpuinfo.splitlines() if line.startswith("processor")) or os.cpu_count(),
-            "jetson_model": jetson, "power_mode": None, "clocks_locked": None,
-            "gpu_name": None if jetson else gpu_name}
+    cpu, count = cpu_model(root)
+    gpu = None
+    if not jetson:
+        gpu = (gpu_name or smi_gpu_name)() if gpu_name is None or callable(gpu_name) else gpu_name
+    return Host(
+        cpu_model=cpu,
+        cpu_count=count,
+        jetson_model=jetson,
+        power_mode=jetson_power_mode(root) if jetson else None,
+        clocks_locked=gpu_clocks_locked(root) if jetson else None,
+        gpu_name=gpu or None,
+    )
 
 
-def detect_host(root: Path = Path("/"), gpu_name: str | None | Callable[[], str | None] = None,
-                use_bench: bool = True) -> dict:
-    """This machine as a dict (cpu_model, cpu_count, jetson_model, power_mode, clocks_locked,
-    gpu_name), by the benchmark package's reader where installed and ``use_bench``.
-    ``gpu_name``: the GPU's name, or a callable that queries it (default: nvidia-smi)."""
-    if gpu_name is None:
-        gpu_name = lambda: gpu_name_from_smi(nvidia_smi("--query-gpu=name", "--format=csv,noheader"))  # noqa: E731
-    name = gpu_name() if callable(gpu_name) else gpu_name
-    if use_bench:
-        try:
-            from omniunet_bench.host import detect_host as bench_detect
-        except ImportError:
-            pass
-        else:
-            host = bench_detect(root, gpu_name=name if name is not None else "").to_dict()
-            host["gpu_name"] = host.get("gpu_name") or None
-            host["detected_by"] = "omniunet_bench.host"
-            return host
-    host = _own_detect(root, name)
-    host["detected_by"] = "omniunet_edge.check.host"
-    return host
+def detect_host(root: Path = Path("/"), gpu_name: str | None | Callable[[], str | None] = None) -> dict:
+    """:func:`read_host` as the check's report holds it: a dict (cpu_model, cpu_count,
+    jetson_model, power_mode, clocks_locked, gpu_name)."""
+    return read_host(root, gpu_name).to_dict()
+
+
+def device_matches(kind: str, match: dict[str, list[str]], jetson_model: str | None, gpu_name: str | None) -> bool:
+    """Whether a host with this device-tree model and GPU name is the device ``kind`` and
+    ``match`` describe (:func:`paper_devices`; a benchmark profile). A ``cpu`` device is any host."""
+    if kind == "cpu":
+        return True
+    if kind == "jetson":
+        return any(m in (jetson_model or "") for m in match.get("device_tree_model", []))
+    return any(m in (gpu_name or "") for m in match.get("gpu_name", []))
 
 
 #: x86 flags (``/proc/cpuinfo``) that change which integer and bf16 kernels ONNX Runtime's
@@ -133,35 +224,17 @@ def cpu_features(root: Path = Path("/"), machine: str | None = None) -> dict:
     return {"arch": machine, "flags": flags, "vnni": vnni, "bf16": bf16, "amx": amx, "int8_kernels": kernels}
 
 
-def paper_profiles(use_bench: bool = True) -> dict[str, dict]:
-    """The paper's figure and device match per profile, from the benchmark package's
-    profiles where installed, else :data:`PAPER`."""
-    if use_bench:
-        try:
-            from omniunet_bench.profiles import load_profile
-        except ImportError:
-            pass
-        else:
-            out = {}
-            for name in PAPER:
-                p = load_profile(name)
-                match = p.match.get("device_tree_model") or p.match.get("gpu_name") or []
-                out[name] = {"title": p.title, "kind": p.kind, "match": list(match), "paper_ms": p.paper_ms}
-            return out
-    return {k: dict(v) for k, v in PAPER.items()}
-
-
-def paper_figure(host: dict, size: tuple[int, int], profiles: dict[str, dict] | None = None) -> dict | None:
-    """The paper's figure for this host (a Jetson Orin Nano or an RTX 2070), or None. Says
-    whether it is comparable: only at the paper's 720x900 input."""
-    profiles = profiles if profiles is not None else paper_profiles()
-    for name, p in profiles.items():
-        seen = host.get("jetson_model") if p["kind"] == "jetson" else host.get("gpu_name")
-        if seen and any(m in seen for m in p["match"]):
-            comparable = tuple(size) == PAPER_SIZE
+def paper_figure(host: dict, size: tuple[int, int], devices: dict[str, dict] | None = None) -> dict | None:
+    """The paper's figure for this host (a :func:`detect_host` dict: a Jetson Orin Nano or an
+    RTX 2070), or None. Says whether it is comparable: only at the paper's 720x900 input."""
+    devices = devices if devices is not None else paper_devices()
+    for name, p in devices.items():
+        if p["kind"] != "cpu" and device_matches(p["kind"], p["match"], host.get("jetson_model"), host.get("gpu_name")):
+            ph, pw = paper_size()
+            comparable = tuple(size) == (ph, pw)
             return {"profile": name, "title": p["title"], "paper_ms": p["paper_ms"], "comparable": comparable,
-                    "note": "PyTorch eager FP32, 720x900, batch 1 (the paper)" if comparable else
-                    f"the paper's figure is for 720x900; this model is {size[0]}x{size[1]}: not comparable"}
+                    "note": f"PyTorch eager FP32, {ph}x{pw}, batch 1 (the paper)" if comparable else
+                    f"the paper's figure is for {ph}x{pw}; this model is {size[0]}x{size[1]}: not comparable"}
     return None
 
 

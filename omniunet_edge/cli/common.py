@@ -1,23 +1,29 @@
 """What every command-line tool of the project shares: the ``--device`` and ``--calibration``
 arguments, argument types (:func:`positive_int`, :func:`positive_float`), the output-path
 check every writer runs before the slow work (:func:`check_output`), atomic writes
-(:func:`write_atomic`) and the logging set-up (one format, on stderr). The CLIs of the
-exporter and the benchmarks use it too."""
+(:func:`write_atomic`), the untrained default model (:func:`default_model`) and the logging
+set-up (one format, on stderr). The CLIs of the exporter and the benchmarks use it too."""
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import logging
 import math
 import os
 import stat
+import subprocess
 import sys
 from collections.abc import Iterable
 from pathlib import Path
 
 from .. import files
-from ..errors import InputError, one_line
+from ..cache import untrained_model_path, warn_if_large
+from ..contract import DEFAULT_HEIGHT, DEFAULT_WIDTH
+from ..errors import InputError, ModelError, one_line
 from ..providers import DEVICE_CHOICES
+
+log = logging.getLogger(__name__)
 
 #: Image files the CLIs write (OpenCV encoders that are always present).
 IMAGE_OUTPUTS = (".png", ".jpg", ".jpeg", ".bmp")
@@ -98,6 +104,36 @@ def write_atomic(path: Path, data: bytes | str) -> Path:
         return files.write_atomic(path, data)
     except files.FileRefused as exc:
         raise InputError(one_line(f"{path} {exc.reason}")) from None
+
+
+def default_model(height: int = DEFAULT_HEIGHT, width: int = DEFAULT_WIDTH) -> Path:
+    """The cached untrained export of the published architecture (the model a CLI runs with
+    no ``--model``), made on first use by the ``omniunet-export --untrained`` command.
+
+    The command runs in a child process of this interpreter: the runtime imports nothing of
+    the exporter (imports run one way, ``omniunet_export`` -> ``omniunet_edge``), and only the
+    export extra, which the child imports, needs torch. Its log lines and its one-line refusal
+    go to this process's stderr.
+
+    Raises:
+        ModelError: not cached and the export extra (torch) is not installed, or the export failed.
+    """
+    path = untrained_model_path(height, width)
+    if path.is_file():
+        return path
+    hint = "making one needs the export extra: pip install '.[export]' in the omniunet-edge checkout"
+    if importlib.util.find_spec("torch") is None or importlib.util.find_spec("omniunet_export") is None:
+        raise ModelError(f"no --model given and no cached untrained model at {path}; {hint}")
+    log.warning("no --model: exporting the UNTRAINED published architecture to %s (once; ~1 min)", path)
+    warn_if_large()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cmd = [sys.executable, "-m", "omniunet_export.cli", "--untrained",
+           "--height", str(height), "--width", str(width), "-o", str(path)]
+    code = subprocess.run(cmd, stdin=subprocess.DEVNULL).returncode
+    if code != 0 or not path.is_file():
+        raise ModelError(f"no --model given and making the untrained model at {path} failed"
+                         f" (omniunet-export --untrained exited {code}; its line above says why)")
+    return path
 
 
 #: The loggers of the three packages.

@@ -20,7 +20,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..cache import ensure_untrained_model
 from ..eval.figure import stamp_untrained
 from ..replay.folder import class_fractions
 from ..errors import InputError, ModelError, OmniUnetError, one_line
@@ -32,6 +31,7 @@ from .common import (
     add_device,
     check_distinct,
     check_output,
+    default_model,
     positive_float,
     setup_logging,
     write_atomic,
@@ -122,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
         check_outputs(args)
         calibration = Calibration.load(args.calibration) if args.calibration else None
         if replay.wanted(args):
-            model = args.model or ensure_untrained_model()
+            model = args.model or default_model()
             seg = _segmenter(model, args, calibration)
             if args.bag is not None and seg.calibration is None:
                 raise InputError(f"no calibration for a {seg.size[0]}x{seg.size[1]} model: a bag holds raw frames,"
@@ -135,7 +135,7 @@ def main(argv: list[str] | None = None) -> int:
             rgb = read_frame(args.rgb, "rgb")
             depth = read_frame(args.depth, "depth") if args.depth else None
             thermal = read_frame(args.thermal, "thermal") if args.thermal else None
-        model = args.model or ensure_untrained_model()
+        model = args.model or default_model()
         seg = _segmenter(model, args, calibration)
         source = "files"
         if not given:

@@ -1,5 +1,5 @@
 """Host, the paper's figure and memory, on fake device trees and nvidia-smi text (no Jetson
-or GPU here); with and without the benchmark package."""
+or GPU here); without the benchmark package too."""
 
 from __future__ import annotations
 
@@ -19,41 +19,55 @@ def fake_root(tmp_path, model: str | None, cpu="Cortex"):
     return tmp_path
 
 
-@pytest.mark.parametrize("use_bench", [True, False])
-def test_jetson_orin_nano_gets_the_papers_673_ms(tmp_path, use_bench):
+def test_jetson_orin_nano_gets_the_papers_673_ms(tmp_path):
     root = fake_root(tmp_path, "NVIDIA Jetson Orin Nano Engineering Reference Developer Kit Super")
-    h = host.detect_host(root, gpu_name=lambda: None, use_bench=use_bench)
+    h = host.detect_host(root, gpu_name=lambda: pytest.fail("a Jetson's GPU is named by its device tree"))
     assert h["jetson_model"].startswith("NVIDIA Jetson Orin Nano") and h["gpu_name"] is None
-    assert h["detected_by"] == ("omniunet_bench.host" if use_bench else "omniunet_edge.check.host")
-    paper = host.paper_figure(h, (720, 900), host.paper_profiles(use_bench))
+    paper = host.paper_figure(h, (720, 900))
     assert paper["profile"] == "orin" and paper["paper_ms"] == 673.0 and paper["comparable"]
-    small = host.paper_figure(h, (72, 104), host.paper_profiles(use_bench))
+    small = host.paper_figure(h, (72, 104))
     assert not small["comparable"] and "not comparable" in small["note"]
 
 
-@pytest.mark.parametrize("use_bench", [True, False])
-def test_rtx_2070_gets_137_5_ms_and_others_none(tmp_path, use_bench):
+def test_rtx_2070_gets_137_5_ms_and_others_none(tmp_path):
     root = fake_root(tmp_path, None, cpu="Intel(R) Core(TM) i7")
-    h = host.detect_host(root, gpu_name="NVIDIA GeForce RTX 2070", use_bench=use_bench)
+    h = host.detect_host(root, gpu_name="NVIDIA GeForce RTX 2070")
     assert h["gpu_name"] == "NVIDIA GeForce RTX 2070" and h["cpu_model"] == "Intel(R) Core(TM) i7"
-    assert host.paper_figure(h, (720, 900), host.paper_profiles(use_bench))["paper_ms"] == 137.5
-    other = host.detect_host(root, gpu_name=lambda: None, use_bench=use_bench)
+    assert h["cpu_count"] == 2
+    assert host.paper_figure(h, (720, 900))["paper_ms"] == 137.5
+    other = host.detect_host(root, gpu_name=lambda: None)
     assert host.paper_figure(other, (720, 900)) is None
+    assert host.detect_host(root, gpu_name="")["gpu_name"] is None
 
 
-def test_built_in_figures_are_the_benchmark_profiles():
+def test_the_papers_figures_have_one_owner():
+    """The package data holds them; the benchmark's profiles take them from there and their
+    own files repeat none of it."""
+    import json
+    from importlib import resources
+
+    devices = host.paper_devices()
+    assert {k: v["paper_ms"] for k, v in devices.items()} == {"orin": 673.0, "rtx2070": 137.5}
+    assert host.paper_size() == (720, 900)
     pytest.importorskip("omniunet_bench")
-    assert host.paper_profiles(use_bench=True) == host.PAPER
+    from omniunet_bench.profiles import load_profile
+
+    for name, d in devices.items():
+        p = load_profile(name)
+        assert (p.title, p.kind, p.match, p.paper_ms, p.paper_note) == (
+            d["title"], d["kind"], d["match"], d["paper_ms"], d["paper_note"])
+        own = json.loads(resources.files("omniunet_bench").joinpath("profiles", f"{name}.json").read_text())
+        assert not set(own) & set(d)
 
 
 def test_without_the_benchmark_package(tmp_path, monkeypatch):
-    """The runtime install (a Jetson) has no omniunet_bench: the check's own reader is used."""
+    """The runtime install (a Jetson) has no omniunet_bench: the check needs none of it."""
+    monkeypatch.setitem(sys.modules, "omniunet_bench", None)
     monkeypatch.setitem(sys.modules, "omniunet_bench.host", None)
     monkeypatch.setitem(sys.modules, "omniunet_bench.profiles", None)
     root = fake_root(tmp_path, "NVIDIA Jetson Orin Nano Developer Kit")
     h = host.detect_host(root, gpu_name=lambda: None)
-    assert h["detected_by"] == "omniunet_edge.check.host" and "Orin Nano" in h["jetson_model"]
-    assert host.paper_profiles() == host.PAPER
+    assert "Orin Nano" in h["jetson_model"] and host.paper_figure(h, (720, 900))["paper_ms"] == 673.0
 
 
 def test_nvidia_smi_text():
