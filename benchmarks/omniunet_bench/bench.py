@@ -321,7 +321,7 @@ def project(model: Path, mode: Mode, precision: str) -> ProjectionRecord:
         if not mode.has_peak(precision):
             roofline([], mode, precision)  # refuses with its reason, before a graph is read
         costs = count_graph(onnx.load(str(model)), precision)
-        return Roofline.from_dict(roofline(costs, mode, precision).to_dict())
+        return roofline(costs, mode, precision)
     except ValueError as exc:
         return ProjectionUnavailable(kind="projection unavailable", reason=str(exc))
     except onnx.shape_inference.InferenceError as exc:  # a graph ONNX's shape inference refuses

@@ -18,6 +18,7 @@ import onnx
 from onnx import TensorProto
 
 from .profiles import Mode
+from .records import ROOFLINE_KIND, Roofline
 
 MATRIX_OPS = {"MatMul", "Gemm", "Conv", "ConvTranspose"}
 VIEW_OPS = {"Reshape", "Squeeze", "Unsqueeze", "Flatten", "Identity"}
@@ -110,25 +111,9 @@ def _flops(node: onnx.NodeProto, ins: list[tuple[int, ...]], outs: list[tuple[in
     return 0.0
 
 
-@dataclass(frozen=True)
-class Projection:
-    precision: str
-    gflop: float
-    matrix_gflop: float
-    megabytes: float
-    lower_bound_ms: float
-    by_op_ms: dict[str, float]
-
-    def to_dict(self) -> dict:
-        return {
-            "kind": "projection (roofline lower bound), not a measurement",
-            "precision": self.precision, "gflop": self.gflop, "matrix_gflop": self.matrix_gflop,
-            "megabytes": self.megabytes, "lower_bound_ms": self.lower_bound_ms, "by_op_ms": self.by_op_ms,
-        }
-
-
-def roofline(costs: list[NodeCost], mode: Mode, precision: str = "fp32") -> Projection:
-    """Per-node ``max(compute, memory)`` time at ``mode``'s peaks, summed."""
+def roofline(costs: list[NodeCost], mode: Mode, precision: str = "fp32") -> Roofline:
+    """Per-node ``max(compute, memory)`` time at ``mode``'s peaks, summed: the record's
+    :class:`~omniunet_bench.records.Roofline`."""
     if not mode.fp32_tflops or not mode.memory_gbs:
         raise ValueError(f"mode {mode.name} lacks a peak: fp32 {mode.fp32_tflops} TFLOPS, {mode.memory_gbs} GB/s")
     if not mode.has_peak(precision):
@@ -143,7 +128,8 @@ def roofline(costs: list[NodeCost], mode: Mode, precision: str = "fp32") -> Proj
         t = max(c.flops / (matrix_peak if c.matrix else vector_peak), c.bytes / bandwidth)
         by_op[c.op] += t * 1e3
         total += t
-    return Projection(
+    return Roofline(
+        kind=ROOFLINE_KIND,
         precision=precision,
         gflop=sum(c.flops for c in costs) / 1e9,
         matrix_gflop=sum(c.flops for c in costs if c.matrix) / 1e9,

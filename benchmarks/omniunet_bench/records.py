@@ -278,9 +278,13 @@ class Memory:
         return cls(ours_peak_rss_mb=d["ours_peak_rss_mb"], baseline=base)
 
 
+#: ``Roofline.kind``: what the figure is.
+ROOFLINE_KIND = "projection (roofline lower bound), not a measurement"
+
+
 @dataclass(frozen=True)
 class Roofline:
-    """The roofline PROJECTION (``flops.Projection.to_dict``), never a measurement."""
+    """The roofline PROJECTION (made by ``flops.roofline``), never a measurement."""
 
     kind: str
     precision: str
