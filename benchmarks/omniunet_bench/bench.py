@@ -10,8 +10,8 @@ and the typed record that holds it (:mod:`.records`; JSON schema in ``benchmarks
   per part (:func:`profile_record`, :func:`model_record`, :func:`baseline_record`,
   :func:`pipeline_record`, :func:`ratios_record`, :func:`memory_record`, :func:`project`).
 
-:func:`format_table` renders a record as the human-readable table and :func:`write_record`
-writes it under ``benchmarks/results/``.
+:func:`write_record` writes the record under ``benchmarks/results/``; its printed table is
+:func:`.table.format_table` (re-exported here).
 """
 
 from __future__ import annotations
@@ -33,13 +33,14 @@ from omniunet_edge.sample import rig_for
 from . import __version__, records
 from .flops import count_graph, roofline
 from .host import Host, check_host
-from .profiles import BenchError, Mode, Profile, load_profile, measure_cpu_mode
+from .profiles import BenchError, Mode, Profile, load_profile, measure_cpu_mode  # noqa: F401  (load_profile: bench.load_profile)
 from .records import (
     Baseline, BaselineMemory, BenchRecord, Memory, ModelRecord, PeerRecord, Pipeline, ProfileRecord, ProjectionRecord,
-    ProjectionUnavailable, Protocol, Ratio, Ratios, Roofline, Setup, Summary,
+    ProjectionUnavailable, Protocol, Ratio, Ratios, Setup, Summary,
 )
 from .peers import PEERS, peer_status
 from .stats import pair_ratio
+from .table import format_table  # noqa: F401  (the run's printed table; re-exported for the CLI)
 from .workers import Worker, start_ours, start_peer, start_torch
 
 SCHEMA = records.SCHEMA  # defined in records; kept here too
@@ -352,73 +353,6 @@ def _versions() -> dict:
     except PackageNotFoundError:
         v["torch"] = None
     return v
-
-
-def format_table(record: BenchRecord) -> str:
-    """The human-readable table of one record."""
-    prof, host, model, proto = record.profile, record.host, record.model, record.protocol
-    label = "" if record.on_profile_hardware else f"  [NOT a {prof.title}: measured on this host]"
-    cols = Summary.COLUMNS
-    lines = [
-        f"profile {prof.name} ({prof.title}, mode {prof.mode}){label}",
-        f"host: {host.jetson_model or host.gpu_name or 'no GPU'}; CPU {host.cpu_model} ({host.cpu_count} cores)",
-        f"model {Path(model.path).name} {model.height}x{model.width}"
-        f" {model.precision}{' (untrained)' if model.untrained else ''};"
-        f" {proto.iterations} iterations, {proto.warmup_excluded} warm-up excluded,"
-        f" interleaved {' / '.join(proto.interleaved)} in separate processes",
-        "",
-        f"{'row':<44}" + "".join(f"{c.replace('_ms', ''):>9}" for c in cols),
-    ]
-    papers = [(f"paper: torch eager, {prof.name}", prof.paper_ms)] if prof.paper_ms else [
-        (f"paper: torch eager, {p.name} (reference only)", p.paper_ms) for p in map(load_profile, ("rtx2070", "orin"))
-    ]
-    for label, ms in papers:
-        lines.append(f"{label:<44}{ms:>9.1f}" + " " * 54 + f"{1000 / ms:>9.2f}")
-
-    def row(name: str, s: Summary) -> str:
-        return f"{name:<44}" + "".join(f"{getattr(s, c):>9.1f}" if c != "fps" else f"{getattr(s, c):>9.2f}"
-                                       for c in cols)
-
-    if record.baseline is not None:
-        lines.append(row(f"baseline: torch eager fp32, {record.baseline.device} (here)", record.baseline.stats))
-    if record.control is not None:
-        lines.append(row("control: a second torch eager worker (here)", record.control))
-    lines.append(row(f"ours: ONNX Runtime {record.providers[0].replace('ExecutionProvider', '')} (here)", record.ours))
-    for p in record.peers:
-        if p.stats is not None:
-            lines.append(row(f"peer: {p.name} (here)", p.stats))
-    if record.pipeline is not None:
-        lines.append(row("ours: Segmenter on raw frames (here)", record.pipeline.total))
-        st = record.pipeline.stages
-        lines.append("  stages (mean ms): " + ", ".join(f"{k} {v.mean_ms:.1f}" for k, v in st.items()))
-    lines.append("")
-    for ratio in Ratio:
-        if ratio in record.ratios:
-            lines.append(f"{ratio.text:<54}{record.ratios[ratio]:>8.3f}")
-    p = record.projection
-    if isinstance(p, Roofline):
-        lines.append(
-            f"roofline PROJECTION (not a measurement), {prof.name} {prof.mode} {p.precision}:"
-            f" {p.gflop:.1f} GFLOP, {p.megabytes:.0f} MB moved -> >= {p.lower_bound_ms:.1f} ms"
-            f" (peak {prof.peak_tflops or 0:.3g} TFLOPS, {prof.memory_gbs or 0:.3g} GB/s)"
-        )
-    mem = record.memory
-    base_mem = mem.baseline
-    lines.append(f"peak RSS: ours {mem.ours_peak_rss_mb:.0f} MB"
-                 + (f", baseline {base_mem.peak_rss_mb:.0f} MB" if base_mem is not None else "")
-                 + (f", baseline GPU {base_mem.gpu_peak_mb:.0f} MB" if base_mem is not None and base_mem.gpu_peak_mb
-                    else ""))
-    setup = record.setup
-    lines.append(f"setup: session {setup.ours_session_s:.1f} s, first run {setup.ours_first_run_ms:.0f} ms"
-                 " (includes a TensorRT engine build where TensorRT runs)")
-    for p in record.peers:
-        if p.skipped is not None:
-            lines.append(f"peer {p.name} skipped: {p.skipped}")
-        else:
-            lines.append(f"peer {p.name} ({p.title}; OpenVINO {p.version}, inference precision {p.precision}):"
-                         f" label agreement with ours {100 * p.label_agreement:.2f} %, ours / peer"
-                         f" {p.ours_over_peer_median_pair:.3f}, compile {p.compile_s:.1f} s, peak RSS {p.peak_rss_mb:.0f} MB")
-    return "\n".join(lines)
 
 
 def write_record(record: BenchRecord, path: Path | None = None) -> Path:
