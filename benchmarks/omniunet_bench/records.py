@@ -31,6 +31,9 @@ One class per JSON object, one field per key, fields in the JSON's key order::
 ``benchmarks/results/``. Values are kept as they come (no conversion), so a round trip keeps
 ints as ints and floats as floats; lists are held as tuples and written back as lists.
 ``from_dict`` refuses an unknown or missing key and another schema.
+
+Long because it is the schema: one small class per JSON object, in the record's key order,
+read whole beside the schema table of ``benchmarks/README.md``.
 """
 
 from __future__ import annotations

@@ -29,6 +29,9 @@ baseline of the export's verification both use it, and it keeps no state of an i
 The fixed-size rewrites of the export (a constant relative-position bias per block, the
 pad/roll/window partition and its inverse as two gathers) live in :mod:`wrapper`, which
 applies them to an export-time view of the model and leaves the model as it was.
+
+Long because it is one network in timm's order (pure window functions, then modules from
+leaf to root, encoder to decoder), read top to bottom against the published code.
 """
 
 from __future__ import annotations
