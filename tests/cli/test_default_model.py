@@ -1,0 +1,61 @@
+"""The untrained default model of the CLIs (``cli.common.default_model``): found in the
+cache, else made by the ``omniunet-export --untrained`` command in a child process (the
+runtime imports nothing of the exporter), with one-line refusals."""
+
+from __future__ import annotations
+
+import subprocess
+
+import pytest
+
+from omniunet_edge import cache
+from omniunet_edge.cli import common
+from omniunet_edge.contract import ModelInfo
+from omniunet_edge.engines import read_metadata
+from omniunet_edge.errors import ModelError
+
+
+@pytest.fixture
+def cache_dir(tmp_path, monkeypatch):
+    monkeypatch.setenv("OMNIUNET_CACHE", str(tmp_path / "cache"))
+    return tmp_path / "cache"
+
+
+def test_a_cached_model_is_used_as_it_is(cache_dir, monkeypatch):
+    path = cache.untrained_model_path(72, 104)
+    path.parent.mkdir(parents=True)
+    path.write_bytes(b"not read here")
+
+    def no_child(*args, **kwargs):
+        raise AssertionError("no export when the model is cached")
+
+    monkeypatch.setattr(subprocess, "run", no_child)
+    assert common.default_model(72, 104) == path
+
+
+def test_without_torch_it_says_what_to_install(cache_dir, monkeypatch):
+    monkeypatch.setattr(common.importlib.util, "find_spec", lambda name: None if name == "torch" else object())
+    with pytest.raises(ModelError, match=r"no cached untrained model at .*omniunet_untrained_720x900\.onnx; making one"
+                                         r" needs the export extra: pip install '\.\[export\]'"):
+        common.default_model()
+
+
+def test_a_failed_export_is_one_line_naming_the_command(cache_dir, capfd):
+    with pytest.raises(ModelError, match=r"omniunet-export --untrained exited 1; its line above says why") as err:
+        common.default_model(0, 9)  # the exporter refuses the size
+    assert "\n" not in str(err.value)
+    assert "omniunet-export: input size must be positive, got 0x9" in capfd.readouterr().err
+    assert not cache.untrained_model_path(0, 9).exists()
+
+
+def test_the_export_command_makes_the_cached_model(cache_dir):
+    """The real child: the published architecture, untrained, at a small size (~400 MB of
+    weights, about half a minute)."""
+    path = common.default_model(64, 96)
+    try:
+        assert path == cache.untrained_model_path(64, 96) and path.is_file()
+        info = ModelInfo.from_metadata(read_metadata(path))
+        assert (info.height, info.width, info.untrained) == (64, 96, True)
+        assert common.default_model(64, 96) == path  # cached now
+    finally:
+        path.unlink(missing_ok=True)
