@@ -31,6 +31,9 @@ One class per JSON object, one field per key, fields in the JSON's key order::
 ``benchmarks/results/``. Values are kept as they come (no conversion), so a round trip keeps
 ints as ints and floats as floats; lists are held as tuples and written back as lists.
 ``from_dict`` refuses an unknown or missing key and another schema.
+
+Long because it is the schema: one small class per JSON object, in the record's key order,
+read whole beside the schema table of ``benchmarks/README.md``.
 """
 
 from __future__ import annotations
@@ -278,9 +281,13 @@ class Memory:
         return cls(ours_peak_rss_mb=d["ours_peak_rss_mb"], baseline=base)
 
 
+#: ``Roofline.kind``: what the figure is.
+ROOFLINE_KIND = "projection (roofline lower bound), not a measurement"
+
+
 @dataclass(frozen=True)
 class Roofline:
-    """The roofline PROJECTION (``flops.Projection.to_dict``), never a measurement."""
+    """The roofline PROJECTION (made by ``flops.roofline``), never a measurement."""
 
     kind: str
     precision: str
