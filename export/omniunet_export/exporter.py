@@ -15,7 +15,6 @@ from __future__ import annotations
 import itertools
 import logging
 import os
-import stat
 import time
 import warnings
 from collections.abc import Mapping, Sequence
@@ -34,6 +33,7 @@ from omniunet_edge.sample import rig_for
 from . import __version__
 from .checkpoint import load_checkpoint
 from .model import OmniUnet, OmniUnetConfig
+from .output_path import check_out_path
 from .reference import rule_input
 from .wrapper import SegmentationGraph, reference_postprocess
 
@@ -198,48 +198,6 @@ def _resolve_classes(classes: str | Path | Sequence[TerrainClass] | None, n_clas
             " pass a matching --classes file"
         )
     return table
-
-
-def check_out_path(out_path: str | Path, checkpoint: str | Path | None = None,
-                   int8_frames: str | Path | None = None) -> Path:
-    """Refuse, before any slow work, an output the export could not complete or that would
-    overwrite its own input: not ``.onnx``; an existing folder, FIFO, device or socket (also
-    through a symlink); the checkpoint itself; a path inside the ``int8_frames`` folder; a
-    folder that cannot be made or written. A missing parent folder is made later.
-
-    Raises:
-        ExportError: one line naming the path and the reason.
-    """
-    out = Path(out_path)
-    if out.suffix.lower() != ".onnx":
-        raise ExportError(f"output {out}: the exported model must end in .onnx, got {out.suffix or '(none)'}")
-    real = Path(os.path.realpath(out))
-    try:
-        st = real.stat()
-    except FileNotFoundError:
-        st = None
-    except NotADirectoryError:
-        raise ExportError(f"output {out}: {real.parent} is not a folder") from None
-    except OSError as exc:
-        raise ExportError(f"output {out}: {exc.strerror or exc}") from None
-    if st is not None and not stat.S_ISREG(st.st_mode):
-        kind = "a folder" if stat.S_ISDIR(st.st_mode) else "not a regular file"
-        raise ExportError(f"output {out} exists and is {kind}")
-    if checkpoint is not None and os.path.realpath(checkpoint) == str(real):
-        raise ExportError(f"output {out} is the checkpoint itself: refusing to overwrite the input")
-    if int8_frames is not None:
-        frames = Path(os.path.realpath(int8_frames))
-        if real == frames or frames in real.parents:
-            raise ExportError(f"output {out} is inside the --int8-frames folder {int8_frames}: refusing to write"
-                              " into the input")
-    folder = real.parent
-    while not folder.exists():
-        folder = folder.parent
-    if not folder.is_dir():
-        raise ExportError(f"output {out}: {folder} is not a folder")
-    if not os.access(folder, os.W_OK | os.X_OK):
-        raise ExportError(f"output {out}: folder {folder} is not writable")
-    return out
 
 
 def export_onnx(

@@ -17,6 +17,7 @@ from omniunet_edge.contract import ModelInfo, TerrainClass
 from omniunet_edge.errors import CheckpointError, ExportError
 from omniunet_export import cli, exporter
 from omniunet_export.exporter import export_onnx, modality_subsets
+from omniunet_export.output_path import check_out_path
 from omniunet_export.reference import rule_input
 from omniunet_export.wrapper import reference_postprocess
 
@@ -302,6 +303,6 @@ def test_outputs_that_cannot_be_written_or_overwrite_an_input_are_refused_first(
         err = capsys.readouterr().err.strip().splitlines()
         assert rc == 1 and len(err) == 1 and says in err[0], (out, err)
         with pytest.raises(ExportError, match=says.replace("-", r"\-")):
-            exporter.check_out_path(out, ckpt, frames)
+            check_out_path(out, ckpt, frames)
     assert ckpt.read_bytes() == b"never read" and (tmp_path / "fifo.onnx").is_fifo()
-    assert exporter.check_out_path(tmp_path / "new" / "deeper" / "m.onnx", ckpt, frames).name == "m.onnx"
+    assert check_out_path(tmp_path / "new" / "deeper" / "m.onnx", ckpt, frames).name == "m.onnx"
