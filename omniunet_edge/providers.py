@@ -4,11 +4,12 @@ Pure code except :func:`tensorrt_version` and :func:`available_providers`, the t
 the hardware: everything else is unit-tested on a CPU-only build. Option names are those of
 ONNX Runtime's TensorRT, CUDA and OpenVINO execution providers.
 
-OpenVINO (``device="openvino"``, x86 hosts) comes with the ``onnxruntime-openvino`` wheel,
-installed in place of ``onnxruntime``. Its CPU device runs at FP32 here
-(``precision=FP32``; the provider accepts only FP32 or ACCURACY on CPU), so its maps are
-ONNX Runtime's: the bf16 that OpenVINO's own default picks on AMX/AVX-512-BF16 CPUs is not
-reachable through it, and is measured only as a benchmark peer, agreement printed.
+OpenVINO through ONNX Runtime (``device="openvino"``, x86 hosts) comes with the
+``onnxruntime-openvino`` wheel, installed in place of ``onnxruntime``. Its CPU device runs at
+FP32 here (``precision=FP32``; the provider accepts only FP32 or ACCURACY on CPU), so its maps
+are ONNX Runtime's. OpenVINO's own runtime (``backend="openvino"``, the ``openvino`` package
+beside ``onnxruntime``: :mod:`omniunet_edge.backends.openvino`) takes the same
+:class:`OpenVINOConfig`, and with it an explicit bf16 or f16 precision.
 """
 
 from __future__ import annotations
@@ -31,6 +32,12 @@ DEVICES = {"tensorrt": TENSORRT, "cuda": CUDA, "openvino": OPENVINO, "cpu": CPU}
 #: What a ``device=`` argument (and every CLI's ``--device``) accepts.
 DEVICE_CHOICES = ("auto", *DEVICES)
 AUTO_ORDER = (TENSORRT, CUDA, OPENVINO, CPU)
+#: Providers that make ``device="auto"`` keep ONNX Runtime without measuring another backend:
+#: TensorRT and CUDA (a Jetson, a GPU host) stay on ONNX Runtime.
+GPU_PROVIDERS = (TENSORRT, CUDA)
+#: ``OpenVINOConfig.precision``: OpenVINO's inference precision hints. f32 is the default;
+#: bf16 and f16 only where asked for (the OpenVINO backend, with its agreement gate).
+OPENVINO_PRECISIONS = ("f32", "bf16", "f16")
 #: Where a device's provider comes from, for the refusal where it is missing.
 PROVIDER_SOURCE = {
     OPENVINO: "install onnxruntime-openvino in place of onnxruntime (x86 Linux or Windows)",
@@ -207,6 +214,9 @@ class OpenVINOConfig:
     #: loads in a fraction of the compile time.
     model_cache: bool = True
     cache_dir: Path | None = None
+    #: Inference precision (:data:`OPENVINO_PRECISIONS`); not f32 only on the OpenVINO
+    #: backend (ONNX Runtime's provider runs FP32).
+    precision: str = "f32"
 
 
 def openvino_options(cfg: OpenVINOConfig, threads: int) -> dict[str, str]:
@@ -217,6 +227,9 @@ def openvino_options(cfg: OpenVINOConfig, threads: int) -> dict[str, str]:
         raise ProviderError(f"OpenVINO device_type must be CPU or GPU, got {cfg.device_type!r}")
     if not isinstance(threads, int) or threads < 1:
         raise ProviderError(f"OpenVINO threads must be a positive integer, got {threads!r}")
+    if cfg.precision != "f32":
+        raise ProviderError(f"OpenVINO precision {cfg.precision!r} needs backend='openvino' (OpenVINO's own"
+                            " runtime); ONNX Runtime's OpenVINO provider runs f32")
     opts = {"device_type": cfg.device_type, "precision": "FP32", "num_of_threads": str(threads)}
     if cfg.model_cache:
         opts["cache_dir"] = str(cfg.cache_dir or openvino_dir())

@@ -10,14 +10,16 @@ check      :mod:`checks`           shapes, dtypes, invalid sensors, whole-frame 
                                    masks and subclasses to plain arrays, unit heuristics
 register   :mod:`registration`     thermal onto the depth grid, then the rig's crop
 normalise  :mod:`normalise`        the network's (1, 5, H, W) input and modality weights
-infer      :mod:`session`          ONNX Runtime: resize and argmax are in the graph
+infer      :mod:`backends`         ONNX Runtime or OpenVINO: resize and argmax are in
+                                   the graph
 result     :mod:`result`           the output checked (:func:`checks.output_fault`), then
                                    :class:`Segmentation`, timed by :mod:`timing`
 ========== ======================= ==================================================
 
 Thread-safe: one instance may be called from several threads at once (ONNX Runtime
-sessions are; the statistics take a lock). Every bad frame raises
-:class:`~omniunet_edge.errors.InputError`, never anything that takes the process down.
+sessions are, the OpenVINO backend serialises its runs; the statistics take a lock). Every
+bad frame raises :class:`~omniunet_edge.errors.InputError`, never anything that takes the
+process down.
 
 The network's output is not trusted: every result is checked (labels below the class count,
 confidence finite and in [0, 1]; three numpy reductions). A frame whose output breaks that is
@@ -65,7 +67,7 @@ from .normalise import Normalised, normalise
 from .providers import CUDAConfig, OpenVINOConfig, TensorRTConfig
 from .registration import REALSENSE_DEPTH_SCALE, Registrar, Sampling, depth_to_metres
 from .result import Segmentation
-from .session import ModelSession
+from .backends import Backend, open_backend
 from .timing import STAGES, RollingStats, StageTimer
 
 log = logging.getLogger(__name__)
@@ -80,9 +82,14 @@ class Segmenter:
     Args:
         model_path: an ``.onnx`` written by ``omniunet-export``.
         device: ``"auto"`` (TensorRT, then CUDA, then OpenVINO, then CPU), ``"tensorrt"``,
-            ``"cuda"``, ``"openvino"`` (FP32, with the ``onnxruntime-openvino`` wheel) or
-            ``"cpu"``. An explicit device that this onnxruntime lacks, or cannot create for
-            this model, raises.
+            ``"cuda"``, ``"openvino"`` (ONNX Runtime's provider, FP32, with the
+            ``onnxruntime-openvino`` wheel) or ``"cpu"``. An explicit device that this
+            onnxruntime lacks, or cannot create for this model, raises. With ``backend``
+            "auto" and no TensorRT or CUDA, ``"auto"`` also measures OpenVINO's own runtime
+            where it is installed and takes the faster (:mod:`~omniunet_edge.backends.choice`).
+        backend: the engine, ``"auto"``, ``"onnxruntime"`` or ``"openvino"`` (OpenVINO's own
+            runtime, the ``openvino`` extra; ``device`` "auto" or "cpu"): see
+            :mod:`omniunet_edge.backends`.
         calibration: the camera rig, for :meth:`segment`: a :class:`Calibration`, or the
             path (str or Path) of a calibration JSON, read with :meth:`Calibration.load`.
             Default: the MaRTA rig when the model's input size is its cropped size, else
@@ -93,9 +100,9 @@ class Segmenter:
         bgr: colour frames arrive as OpenCV B, G, R (True or False).
         threads: CPU intra-op threads, an integer 1..1024; default the physical cores.
         tensorrt, cuda, openvino: provider settings (``TensorRTConfig``, ``CUDAConfig``,
-            ``OpenVINOConfig``).
+            ``OpenVINOConfig``; the latter also the OpenVINO backend's, with its precision).
         flush_denormals: the model's CPU threads flush denormal floats to zero (see
-            :class:`~omniunet_edge.session.ModelSession`: 1.9x faster FP32 on small weights,
+            :class:`~omniunet_edge.backends.onnxrt.OnnxRuntimeBackend`: 1.9x faster FP32 on small weights,
             labels unchanged). Off by default: ONNX Runtime sets the mode on the creating
             thread too, which an embedding process inherits. The project's CLIs, service and
             ROS node turn it on.
@@ -122,6 +129,7 @@ class Segmenter:
         device: str = "auto",
         calibration: Calibration | None = None,
         *,
+        backend: str = "auto",
         sampling: Sampling = "floor",
         depth_scale: float = REALSENSE_DEPTH_SCALE,
         bgr: bool = False,
@@ -145,8 +153,8 @@ class Segmenter:
         elif calibration is not None and not isinstance(calibration, Calibration):
             raise InputError(f"calibration must be a Calibration, the path of a calibration JSON or None,"
                              f" got {type(calibration).__name__}")
-        self.session = ModelSession(model_path, device, threads=threads, tensorrt=tensorrt, cuda=cuda,
-                                    openvino=openvino, flush_denormals=flush_denormals)
+        self.session: Backend = open_backend(model_path, device, backend, threads=threads, tensorrt=tensorrt,
+                                             cuda=cuda, openvino=openvino, flush_denormals=flush_denormals)
         self.model_path = self.session.path
         self.info = self.session.info
         self.size = self.session.size
@@ -183,7 +191,8 @@ class Segmenter:
 
     @property
     def providers(self) -> list[str]:
-        """Providers registered in the session, in priority order."""
+        """Where the model runs, in priority order (ONNX Runtime's providers, or the OpenVINO
+        backend's device)."""
         return self.session.providers
 
     def node_assignment(self) -> dict[str, int]:

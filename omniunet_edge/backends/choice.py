@@ -1,0 +1,150 @@
+"""``device="auto"`` picks the backend by measurement on the host.
+
+Where OpenVINO is installed and ONNX Runtime would run the model on its CPU (or OpenVINO)
+provider, the OpenVINO backend is compiled and checked against ONNX Runtime's CPU provider
+(:func:`.parity.parity`); if it passes, both run the same seeded frame, one warm-up run and
+then :data:`CHOICE_RUNS` timed runs each, interleaved, and the lower median wins. The choice
+and its figures are logged, kept on the chosen backend (``Backend.selection``, which
+``omniunet-check`` writes to its JSON) and recorded in the cache
+(:func:`record_path`: beside OpenVINO's compiled models, named by the model's sha256 and a
+key of the host), so a later load on the same host re-uses it without measuring. A record
+is keyed by everything the figures depend on (CPU model and its AVX-512/AMX flags, threads,
+ONNX Runtime's and OpenVINO's versions, the precision); anything else is a new measurement.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import platform
+import statistics
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+
+from ..cache import openvino_dir
+from ..contract import sha256_file
+from ..errors import ModelError, ProviderError
+from ..providers import CPU, OpenVINOConfig, physical_cores
+from .base import Backend, seeded_feeds
+
+log = logging.getLogger(__name__)
+
+#: Timed runs per backend after one warm-up run each (the median is compared).
+CHOICE_RUNS = 3
+#: CPU flags the engines' kernels depend on (/proc/cpuinfo names).
+HOST_FLAGS = ("avx2", "avx512f", "avx512_vnni", "avx512_bf16", "amx_tile", "amx_bf16", "amx_int8")
+
+
+def host_identity(threads: int, precision: str, root: Path = Path("/")) -> dict:
+    """What a measured choice depends on, beside the model: CPU, flags, threads, versions."""
+    import onnxruntime as ort
+
+    from .openvino import openvino_version
+
+    try:
+        cpuinfo = (root / "proc/cpuinfo").read_text(errors="replace")
+    except OSError:
+        cpuinfo = ""
+    lines = cpuinfo.splitlines()
+    names = [ln.split(":", 1)[1].strip() for ln in lines if ln.lower().startswith("model name")]
+    flags = next((set(ln.split(":", 1)[1].split()) for ln in lines if ln.startswith("flags")), set())
+    return {"cpu": names[0] if names else platform.processor() or platform.machine(),
+            "machine": platform.machine(), "flags": [f for f in HOST_FLAGS if f in flags],
+            "threads": threads, "onnxruntime": ort.__version__, "openvino": openvino_version(),
+            "openvino_precision": precision}
+
+
+def host_key(host: dict) -> str:
+    return hashlib.sha256(json.dumps(host, sort_keys=True).encode()).hexdigest()[:12]
+
+
+def record_path(model_sha256: str, host: dict, cfg: OpenVINOConfig) -> Path:
+    """Where the choice for this model on this host is recorded."""
+    return (cfg.cache_dir or openvino_dir()) / "choices" / f"{model_sha256[:16]}-{host_key(host)}.json"
+
+
+def measure(backends: dict[str, Backend], runs: int = CHOICE_RUNS) -> dict[str, list[float]]:
+    """ms of ``runs`` timed runs of each backend on the same seeded frame, interleaved,
+    after one warm-up run each (the seam the tests replace: no timed unit tests)."""
+    first = next(iter(backends.values()))
+    image, modalities = seeded_feeds(first.size, seed=1)
+    for b in backends.values():
+        b.run(image, modalities)
+    times: dict[str, list[float]] = {name: [] for name in backends}
+    for _ in range(runs):
+        for name, b in backends.items():
+            t0 = time.perf_counter()
+            b.run(image, modalities)
+            times[name].append((time.perf_counter() - t0) * 1e3)
+    return times
+
+
+def _read(path: Path, sha: str, host: dict) -> dict | None:
+    try:
+        rec = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(rec, dict) or rec.get("sha256") != sha or rec.get("host") != host \
+            or rec.get("chosen") not in ("onnxruntime", "openvino"):
+        return None
+    return rec
+
+
+def _write(path: Path, rec: dict) -> None:
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(rec, indent=2) + "\n")
+        tmp.replace(path)
+    except OSError as exc:  # a read-only cache costs a measurement next time, nothing else
+        log.warning("cannot record the backend choice in %s: %s", path, exc)
+
+
+def choose(ort: Backend, *, threads: int | None, openvino: OpenVINOConfig, flush_denormals: bool) -> Backend:
+    """ONNX Runtime's backend ``ort`` or an OpenVINO backend of the same file, whichever
+    the record (or a measurement) says is faster here; the other is dropped."""
+    from .openvino import OpenVINOBackend
+
+    threads = threads or physical_cores()
+    sha = sha256_file(ort.path)
+    host = host_identity(threads, openvino.precision)
+    path = record_path(sha, host, openvino)
+    rec = _read(path, sha, host)
+    reference = ort if ort.providers[0] == CPU else None
+    if rec is not None and rec["chosen"] == "onnxruntime":
+        return _chosen(ort, rec, "record", path)
+    try:
+        ov = OpenVINOBackend(ort.path, "auto", threads=threads, openvino=openvino,
+                             flush_denormals=flush_denormals, reference=reference)
+    except (ProviderError, ModelError) as exc:
+        log.warning("device auto: keeping ONNX Runtime for %s: %s", ort.path.name, exc)
+        rec = {"sha256": sha, "host": host, "chosen": "onnxruntime", "figures": None,
+               "reason": f"OpenVINO refused: {exc}", "created": _now()}
+        _write(path, rec)
+        return _chosen(ort, rec, "measured", path)
+    if rec is not None:
+        return _chosen(ov, rec, "record", path)
+    times = measure({"onnxruntime": ort, "openvino": ov})
+    figures = {name: {"median_ms": statistics.median(t), "runs_ms": t} for name, t in times.items()}
+    chosen = min(figures, key=lambda n: figures[n]["median_ms"])
+    rec = {"sha256": sha, "host": host, "chosen": chosen, "figures": figures,
+           "providers": {"onnxruntime": ort.providers, "openvino": ov.providers},
+           "openvino_parity": ov.parity.to_dict(), "openvino_precision": ov.precision,
+           "reason": f"{chosen} was faster: median {figures[chosen]['median_ms']:.1f} ms against"
+                     f" {max(f['median_ms'] for f in figures.values()):.1f} ms over {CHOICE_RUNS} runs",
+           "created": _now()}
+    _write(path, rec)
+    return _chosen(ov if chosen == "openvino" else ort, rec, "measured", path)
+
+
+def _chosen(backend: Backend, rec: dict, source: str, path: Path) -> Backend:
+    backend.selection = {**rec, "source": source, "record": str(path)}
+    log.info("device auto: %s for %s (%s, %s)", backend.name, backend.path.name, rec["reason"],
+             "from the record" if source == "record" else "measured now")
+    return backend
+
+
+def _now() -> str:
+    return datetime.now(timezone.utc).isoformat(timespec="seconds")

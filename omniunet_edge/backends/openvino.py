@@ -1,0 +1,216 @@
+"""``OpenVINOBackend``: one exported model compiled by OpenVINO's own runtime (the
+``openvino`` package, the optional ``openvino`` extra, installed beside ``onnxruntime``).
+
+Not ONNX Runtime's OpenVINO provider (``device="openvino"``, which needs the
+``onnxruntime-openvino`` wheel in place of ``onnxruntime`` and runs f32 only): OpenVINO reads
+the same ``.onnx`` and compiles it for its CPU (or Intel GPU) device. :func:`openvino_plan`
+decides first, from the file alone (pure file work: runs without OpenVINO installed): the
+contract metadata, the device, and the compile properties:
+
+- ``INFERENCE_PRECISION_HINT=f32`` explicitly. OpenVINO's CPU default is bf16 on CPUs with
+  AVX-512 BF16 or AMX, which changes labels; bf16 (or f16) runs only where asked for
+  (``OpenVINOConfig(precision="bf16")``), where the device offers it, and with its own gate:
+  label agreement with ONNX Runtime's CPU provider of at least
+  :data:`~.parity.REDUCED_MIN_AGREEMENT` (the FP16 export's). f32 must pass the contract's
+  parity rule (:func:`.parity.parity`). Either is checked before use; a backend that fails
+  is refused (``device="auto"`` then keeps ONNX Runtime).
+- ``PERFORMANCE_HINT=LATENCY`` and ``INFERENCE_NUM_THREADS`` (default the physical cores):
+  one frame at a time, as the rover runs.
+- ``CACHE_DIR``: OpenVINO caches the compiled model under :func:`cache.openvino_dir`
+  (keyed by OpenVINO from the model and the properties): a later load skips the compile.
+- ``CPU_DENORMALS_OPTIMIZATION`` with ``flush_denormals``, as ONNX Runtime's FTZ/DAZ.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from numpy.typing import NDArray
+
+from ..cache import openvino_dir
+from ..checks import MAX_THREADS, check_count, check_flag, check_instance
+from ..contract import ModelInfo
+from ..engines import read_metadata
+from ..errors import ModelError, OmniUnetError, ProviderError, one_line
+from ..providers import OPENVINO_PRECISIONS, OpenVINOConfig, physical_cores
+from .base import Backend, check_device, checked_path
+from .parity import Parity, parity
+
+log = logging.getLogger(__name__)
+
+#: What ``pip install`` gives this backend (the BACKENDS table's extras text).
+OPENVINO_EXTRA = "pip install '.[openvino]' in the omniunet-edge checkout (the openvino package)"
+
+
+@dataclass(frozen=True)
+class OpenVINOPlan:
+    """How an OpenVINO compiled model of one file is made: the device, the compile
+    properties and the contract metadata (read from the file without loading the graph)."""
+
+    model: Path
+    device: str
+    properties: dict[str, str]
+    precision: str
+    metadata: dict[str, str]
+
+    @property
+    def cache_dir(self) -> Path | None:
+        d = self.properties.get("CACHE_DIR")
+        return Path(d) if d else None
+
+
+def openvino_plan(path: Path, cfg: OpenVINOConfig, *, threads: int | None = None,
+                  flush_denormals: bool = False) -> OpenVINOPlan:
+    """The :class:`OpenVINOPlan` of ``path`` (pure file work: runs without OpenVINO).
+
+    Raises:
+        ModelError: the file is not an OmniUnet export of a known contract.
+        ProviderError: a device or precision OpenVINO's backend does not take.
+    """
+    if cfg.device_type not in ("CPU", "GPU"):
+        raise ProviderError(f"OpenVINO device_type must be CPU or GPU, got {cfg.device_type!r}")
+    if cfg.precision not in OPENVINO_PRECISIONS:
+        raise ProviderError(f"OpenVINO precision must be one of {', '.join(OPENVINO_PRECISIONS)},"
+                            f" got {cfg.precision!r}")
+    metadata = read_metadata(path)
+    ModelInfo.from_metadata(metadata)  # a foreign file is refused before any compile
+    props = {"PERFORMANCE_HINT": "LATENCY", "INFERENCE_NUM_THREADS": str(threads or physical_cores()),
+             "INFERENCE_PRECISION_HINT": cfg.precision}
+    if cfg.model_cache:
+        props["CACHE_DIR"] = str(cfg.cache_dir or openvino_dir())
+    if flush_denormals and cfg.device_type == "CPU":
+        props["CPU_DENORMALS_OPTIMIZATION"] = "YES"
+    return OpenVINOPlan(path, cfg.device_type, props, cfg.precision, dict(metadata))
+
+
+def openvino_version() -> str | None:
+    """The installed OpenVINO's version, or None where it cannot be imported."""
+    try:
+        import openvino as ov
+    except ImportError:
+        return None
+    return str(ov.__version__)
+
+
+def compile_model(plan: OpenVINOPlan):
+    """``(compiled model, compile seconds)`` of ``plan``: the one place OpenVINO compiles
+    an OmniUnet (the backend and the benchmark's OpenVINO peers).
+
+    Raises:
+        ProviderError: the device lacks the precision asked for.
+        ModelError: OpenVINO cannot read or compile the file (its reason, on one line).
+    """
+    import openvino as ov
+
+    core = ov.Core()
+    try:
+        caps = [str(c) for c in core.get_property(plan.device, "OPTIMIZATION_CAPABILITIES")]
+    except Exception as exc:  # OpenVINO raises RuntimeError for a device it lacks
+        raise ProviderError(one_line(f"OpenVINO has no {plan.device} device here: {exc}")) from None
+    if plan.precision != "f32" and plan.precision.upper() not in caps:
+        raise ProviderError(f"OpenVINO precision {plan.precision} refused: the {plan.device} device here does"
+                            f" not offer it (it offers {', '.join(caps)})")
+    t0 = time.perf_counter()
+    try:
+        compiled = core.compile_model(str(plan.model), plan.device, plan.properties)
+    except Exception as exc:  # OpenVINO's own exception types
+        raise ModelError(one_line(f"OpenVINO cannot compile model {plan.model}: {type(exc).__name__}: {exc}")) from None
+    return compiled, time.perf_counter() - t0
+
+
+def element_type_name(t) -> str:
+    """OpenVINO's element type as its short name: "f32", "bf16"."""
+    return getattr(t, "type_name", None) or getattr(t, "get_type_name", lambda: str(t))()
+
+
+class OpenVINOBackend(Backend):
+    """One exported OmniUnet compiled by OpenVINO (``backend="openvino"``).
+
+    Args:
+        model_path: an ``.onnx`` written by ``omniunet-export``.
+        device: ``"auto"`` or ``"cpu"`` (OpenVINO's ``OpenVINOConfig.device_type``, CPU by
+            default); another device is ONNX Runtime's.
+        threads: OpenVINO's inference threads; default the physical cores.
+        openvino: device, precision and compiled-model cache (:class:`OpenVINOConfig`).
+        flush_denormals: OpenVINO's CPU flushes denormals (as ONNX Runtime's FTZ/DAZ).
+        reference: the ONNX Runtime CPU backend the parity run compares with; default a new
+            one on the same file, dropped after the check.
+
+    Runs are serialised (one infer request; OpenVINO's requests are not thread-safe).
+
+    Raises:
+        ModelError: the file is missing, corrupt or not an OmniUnet export.
+        InputError: a setting of the wrong type or value.
+        ProviderError: OpenVINO is not installed, the device lacks the precision, or the
+            compiled model fails its gate against ONNX Runtime's CPU provider.
+    """
+
+    name = "openvino"
+
+    def __init__(self, model_path: str | Path, device: str = "auto", *, threads: int | None = None,
+                 openvino: OpenVINOConfig | None = None, flush_denormals: bool = False,
+                 reference: Backend | None = None) -> None:
+        device = check_device(device)
+        threads = check_count("threads", threads, maximum=MAX_THREADS, optional=True)
+        check_instance("openvino", openvino, OpenVINOConfig)
+        self.flush_denormals = check_flag("flush_denormals", flush_denormals)
+        self.path = checked_path(model_path)
+        if device not in ("auto", "cpu"):
+            raise ProviderError(f"backend 'openvino' runs on OpenVINO's own device (OpenVINOConfig.device_type);"
+                                f" device must be 'auto' or 'cpu', got {device!r}")
+        if openvino_version() is None:
+            raise ProviderError(f"backend 'openvino' needs OpenVINO, which is not installed ({OPENVINO_EXTRA})")
+        self.plan = openvino_plan(self.path, openvino or OpenVINOConfig(), threads=threads,
+                                  flush_denormals=self.flush_denormals)
+        self.info = ModelInfo.from_metadata(self.plan.metadata)
+        self._compiled, self.compile_s = compile_model(self.plan)
+        self._check_signature()
+        self._request = self._compiled.create_infer_request()
+        self._lock = threading.Lock()
+        self._ports = {p.get_any_name(): p for p in self._compiled.outputs}
+        #: What OpenVINO compiled to ("f32", "bf16"): the hint asked for, as the device took it.
+        self.precision = element_type_name(self._compiled.get_property("INFERENCE_PRECISION_HINT"))
+        log.info("OpenVINO %s compiled %s in %.1f s (%s, %s threads)", self.plan.device, self.path.name,
+                 self.compile_s, self.precision, self.plan.properties["INFERENCE_NUM_THREADS"])
+        #: The gate's figures against ONNX Runtime's CPU provider.
+        self.parity: Parity = self._check_parity(reference)
+
+    def _check_parity(self, reference: Backend | None) -> Parity:
+        from .onnxrt import OnnxRuntimeBackend
+
+        try:
+            ref = reference or OnnxRuntimeBackend(self.path, "cpu", threads=int(self.plan.properties[
+                "INFERENCE_NUM_THREADS"]), flush_denormals=self.flush_denormals)
+            result = parity(self, ref, reduced=self.plan.precision != "f32")
+        except OmniUnetError as exc:
+            raise ModelError(one_line(f"model {self.path.name}: the OpenVINO parity run failed: {exc}")) from None
+        if not result.passed:
+            raise ProviderError(f"backend 'openvino' ({self.plan.precision}) refused: OpenVINO's results on"
+                                f" {self.path.name} differ from ONNX Runtime CPU's on a seeded frame"
+                                f" ({result.figures()}; it needs {result.rule()}); use backend='onnxruntime'")
+        log.info("OpenVINO (%s) agrees with ONNX Runtime CPU on %s: %s", self.precision, self.path.name,
+                 result.figures())
+        return result
+
+    def _signature(self) -> dict[str, tuple[str, tuple[int, ...]]]:
+        out = {}
+        for port in [*self._compiled.inputs, *self._compiled.outputs]:
+            shape = port.get_partial_shape()
+            dims = tuple(int(d) for d in shape.to_shape()) if shape.is_static else (str(shape),)
+            out[port.get_any_name()] = (str(port.get_element_type().to_dtype()), dims)
+        return out
+
+    @property
+    def providers(self) -> list[str]:
+        return [f"OpenVINO:{self.plan.device}"]
+
+    def _run_impl(self, feeds: dict[str, NDArray], outputs: Sequence[str]) -> list[NDArray]:
+        ports = [self._ports[name] for name in outputs]
+        with self._lock:
+            result = self._request.infer(feeds)  # copies the outputs (share_outputs=False)
+            return [result[p] for p in ports]
