@@ -43,6 +43,9 @@ from .parity import Parity, parity
 
 log = logging.getLogger(__name__)
 
+#: OpenVINOConfig.precision -> the device's OPTIMIZATION_CAPABILITIES entry that offers it.
+_CAPABILITY = {"bf16": "BF16", "f16": "FP16"}
+
 #: What ``pip install`` gives this backend (the BACKENDS table's extras text).
 OPENVINO_EXTRA = "pip install '.[openvino]' in the omniunet-edge checkout (the openvino package)"
 
@@ -112,7 +115,7 @@ def compile_model(plan: OpenVINOPlan):
         caps = [str(c) for c in core.get_property(plan.device, "OPTIMIZATION_CAPABILITIES")]
     except Exception as exc:  # OpenVINO raises RuntimeError for a device it lacks
         raise ProviderError(one_line(f"OpenVINO has no {plan.device} device here: {exc}")) from None
-    if plan.precision != "f32" and plan.precision.upper() not in caps:
+    if plan.precision != "f32" and _CAPABILITY[plan.precision] not in caps:
         raise ProviderError(f"OpenVINO precision {plan.precision} refused: the {plan.device} device here does"
                             f" not offer it (it offers {', '.join(caps)})")
     t0 = time.perf_counter()

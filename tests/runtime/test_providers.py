@@ -126,10 +126,10 @@ def test_a_provider_onnxruntime_drops_is_refused(small_onnx, monkeypatch, caplog
     """ONNX Runtime runs a model on the next provider when it cannot create the one asked
     for, with only a warning. Here the CPU-only build is told CUDA exists: the real session
     drops it, and an explicit device refuses; auto says it and runs on the CPU."""
-    from omniunet_edge import session as session_mod
+    from omniunet_edge.backends import onnxrt
     from omniunet_edge.session import ModelSession
 
-    monkeypatch.setattr(session_mod, "available_providers", lambda: [CUDA, CPU])
+    monkeypatch.setattr(onnxrt, "available_providers", lambda: [CUDA, CPU])
     with pytest.raises(ProviderError) as err:
         ModelSession(small_onnx, "cuda")
     assert str(err.value) == (f"device 'cuda': ONNX Runtime could not create CUDAExecutionProvider for"

@@ -1,0 +1,240 @@
+"""The backends behind the Segmenter's seam: OpenVINO's own runtime beside ONNX Runtime, its
+parity and precision gates, and ``device="auto"``'s measured choice.
+
+The OpenVINO tests run on the real ``openvino`` package (``scripts/setup`` installs the
+extra) and skip with a reason where it is absent. The timing of the choice is replaced by a
+seam (``choice.measure``): the contract is what is chosen from which figures, where it is
+recorded, and that a second load re-uses it; no test depends on this host's speeds.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+
+import numpy as np
+import pytest
+
+from omniunet_edge import contract
+from omniunet_edge.backends import BACKENDS, choice, installed_backends, onnxrt, open_backend
+from omniunet_edge.backends.base import seeded_feeds
+from omniunet_edge.backends.onnxrt import OnnxRuntimeBackend
+from omniunet_edge.backends.openvino import OpenVINOBackend, openvino_plan
+from omniunet_edge.backends.parity import REDUCED_MIN_AGREEMENT, Parity
+from omniunet_edge.contract import sha256_file
+from omniunet_edge.errors import ModelError, ProviderError
+from omniunet_edge.providers import CPU, CUDA, OpenVINOConfig, openvino_options
+from omniunet_edge.segmenter import Segmenter
+
+from ..conftest import SMALL_SIZE
+
+needs_openvino = pytest.mark.skipif(importlib.util.find_spec("openvino") is None,
+                                    reason="OpenVINO is not installed (pip install '.[openvino]')")
+
+
+@pytest.fixture(scope="module")
+def untrained_onnx(tmp_path_factory, small_config):
+    """The reduced architecture with seeded timm-init weights at SMALL_SIZE: a graph
+    OpenVINO computes as ONNX Runtime does (the rule-weight ``small_onnx`` it does not)."""
+    from omniunet_export.exporter import export_onnx
+
+    h, w = SMALL_SIZE
+    return export_onnx(None, tmp_path_factory.mktemp("untrained") / "untrained.onnx", height=h, width=w,
+                       untrained=True, untrained_config=small_config, verify=False)
+
+
+@pytest.fixture
+def cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("OMNIUNET_CACHE", str(tmp_path / "cache"))
+    return tmp_path / "cache"
+
+
+def _openvino_or_skip(path, **kw) -> OpenVINOBackend:
+    """An OpenVINO backend of ``path``, or a skip where OpenVINO refuses it on this host
+    (its f32 kernels differ by host; the gate's refusal is tested on its own below)."""
+    try:
+        return OpenVINOBackend(path, **kw)
+    except ProviderError as exc:
+        pytest.skip(f"OpenVINO refuses this model on this host: {exc}")
+
+
+# -- pure: the plan, the table, the gates ------------------------------------------------------
+
+def test_openvino_plan_is_f32_latency_cached_without_openvino(small_onnx, cache, monkeypatch):
+    monkeypatch.setitem(sys.modules, "openvino", None)  # the plan is file work only
+    plan = openvino_plan(small_onnx, OpenVINOConfig(), threads=3, flush_denormals=True)
+    assert plan.properties == {"PERFORMANCE_HINT": "LATENCY", "INFERENCE_NUM_THREADS": "3",
+                               "INFERENCE_PRECISION_HINT": "f32", "CACHE_DIR": str(cache / "openvino"),
+                               "CPU_DENORMALS_OPTIMIZATION": "YES"}
+    assert plan.device == "CPU" and plan.cache_dir == cache / "openvino" and plan.metadata["omniunet.precision"]
+    off = openvino_plan(small_onnx, OpenVINOConfig(model_cache=False, precision="bf16"), threads=1)
+    assert "CACHE_DIR" not in off.properties and "CPU_DENORMALS_OPTIMIZATION" not in off.properties
+    assert off.properties["INFERENCE_PRECISION_HINT"] == "bf16"
+    with pytest.raises(ProviderError, match="OpenVINO precision must be one of f32, bf16, f16, got 'int4'"):
+        openvino_plan(small_onnx, OpenVINOConfig(precision="int4"))
+    foreign = cache.parent / "foreign.onnx"
+    foreign.write_bytes(b"not an onnx file")
+    with pytest.raises(ModelError, match="cannot read the metadata of"):
+        openvino_plan(foreign, OpenVINOConfig())
+
+
+def test_reduced_precision_never_goes_through_onnxruntimes_provider():
+    with pytest.raises(ProviderError, match="OpenVINO precision 'bf16' needs backend='openvino'"):
+        openvino_options(OpenVINOConfig(precision="bf16"), 2)
+
+
+def test_the_gates():
+    """f32: the contract's parity rule (logits and 99.9 % labels); bf16/f16: labels alone,
+    at the FP16 export's 99.5 %."""
+    assert Parity(1e-4, 1.0, True, "parity").passed
+    assert not Parity(0.4, 1.0, False, "parity").passed
+    assert not Parity(0.0, 0.998, True, "parity").passed
+    assert Parity(0.4, REDUCED_MIN_AGREEMENT, False, "agreement").passed
+    assert not Parity(0.0, 0.994, True, "agreement").passed
+    assert Parity(float("nan"), 0.2, False, "agreement").to_dict()["passed"] is False
+
+
+def test_one_table_of_backends():
+    assert list(BACKENDS) == ["onnxruntime", "openvino"]
+    assert BACKENDS["openvino"].load() is OpenVINOBackend and BACKENDS["onnxruntime"].load() is OnnxRuntimeBackend
+    from omniunet_edge.session import ModelSession
+
+    assert ModelSession is OnnxRuntimeBackend
+
+
+# -- ONNX Runtime only: nothing changes ---------------------------------------------------------
+
+def test_without_openvino_auto_is_onnxruntime_unchanged(small_onnx, cache, monkeypatch):
+    monkeypatch.setitem(sys.modules, "openvino", None)  # import openvino raises ImportError
+    monkeypatch.setattr(choice, "measure", _must_not_measure)
+    assert installed_backends() == ["onnxruntime"]
+    seg = Segmenter(small_onnx, device="auto")
+    assert type(seg.session) is OnnxRuntimeBackend and seg.providers == [CPU] and seg.session.selection is None
+    assert not (cache / "openvino").exists()
+    with pytest.raises(ProviderError) as err:
+        Segmenter(small_onnx, backend="openvino")
+    assert str(err.value) == ("backend 'openvino' needs OpenVINO, which is not installed (pip install '.[openvino]'"
+                              " in the omniunet-edge checkout (the openvino package))")
+
+
+def test_a_gpu_host_keeps_onnxruntime_without_measuring(small_onnx, cache, monkeypatch):
+    """Where ONNX Runtime would run CUDA (or TensorRT) first, auto is its own order: here
+    the CPU build is told CUDA exists; the session drops it and runs on the CPU, and no
+    other backend is compiled or timed."""
+    monkeypatch.setattr(onnxrt, "available_providers", lambda: [CUDA, CPU])
+    monkeypatch.setattr(choice, "measure", _must_not_measure)
+    monkeypatch.setattr(choice, "choose", _must_not_measure)
+    b = open_backend(small_onnx, "auto")
+    assert type(b) is OnnxRuntimeBackend and b.providers_requested == [CUDA, CPU] and b.selection is None
+
+
+def test_explicit_device_or_backend_is_never_measured(small_onnx, cache, monkeypatch):
+    monkeypatch.setattr(choice, "measure", _must_not_measure)
+    assert type(open_backend(small_onnx, "cpu")) is OnnxRuntimeBackend
+    assert type(open_backend(small_onnx, "auto", "onnxruntime")) is OnnxRuntimeBackend
+    with pytest.raises(ProviderError, match="device must be 'auto' or 'cpu', got 'cuda'"):
+        open_backend(small_onnx, "cuda", "openvino")
+
+
+def _must_not_measure(*args, **kwargs):
+    raise AssertionError("measured where it must not")
+
+
+# -- real OpenVINO --------------------------------------------------------------------------------
+
+@needs_openvino
+def test_openvino_backend_gives_onnxruntimes_outputs(untrained_onnx, cache):
+    ov = _openvino_or_skip(untrained_onnx)
+    cpu = OnnxRuntimeBackend(untrained_onnx, "cpu")
+    assert ov.providers == ["OpenVINO:CPU"] and ov.precision == "f32" and ov.size == SMALL_SIZE
+    assert ov.parity.gate == "parity" and ov.parity.passed
+    image, mods = seeded_feeds(SMALL_SIZE, seed=5)
+    labels, conf = ov.run(image, mods)
+    assert labels.dtype == np.uint8 and labels.shape == (1, *SMALL_SIZE) and conf.dtype == np.float32
+    assert ov.output_fault(labels, conf) is None
+    assert np.mean(labels == cpu.run(image, mods)[0]) >= contract.PARITY_MIN_AGREEMENT
+    out = ov.run(image, mods, outputs=[contract.OUTPUT_LOGITS])
+    assert list(out) == [contract.OUTPUT_LOGITS]
+    assert out[contract.OUTPUT_LOGITS].shape == contract.logits_shape(*SMALL_SIZE, ov.info.n_classes)
+    assert ov.warmup() > 0
+    assert any((cache / "openvino").iterdir())  # the compiled model, cached
+
+
+@needs_openvino
+def test_openvino_is_refused_where_it_disagrees(untrained_onnx, small_onnx, cache):
+    """The parity check refuses a compiled model whose results differ from the CPU
+    provider's: here the reference is another network of the same size (the rule-weight
+    export), so they differ on every host."""
+    reference = OnnxRuntimeBackend(small_onnx, "cpu")
+    with pytest.raises(ProviderError) as err:
+        OpenVINOBackend(untrained_onnx, reference=reference)
+    msg = str(err.value)
+    assert msg.startswith(f"backend 'openvino' (f32) refused: OpenVINO's results on {untrained_onnx.name} differ"
+                          " from ONNX Runtime CPU's on a seeded frame (max |dlogit| ")
+    assert msg.endswith("it needs |dlogit| <= 0.001 + 0.001*|logit| and >= 99.9 %); use backend='onnxruntime'")
+    assert "\n" not in msg
+
+
+@needs_openvino
+@pytest.mark.parametrize("precision", ["bf16", "f16"])
+def test_a_reduced_precision_is_explicit_and_gated(untrained_onnx, cache, precision):
+    """bf16/f16 only where asked, on a device that offers it, and only within the agreement
+    gate; the default is f32 whatever OpenVINO's own default on this CPU."""
+    import openvino as ov
+
+    caps = ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
+    cfg = OpenVINOConfig(precision=precision)
+    try:
+        b = OpenVINOBackend(untrained_onnx, openvino=cfg)
+    except ProviderError as exc:
+        msg = str(exc)
+        if {"bf16": "BF16", "f16": "FP16"}[precision] not in caps:
+            assert msg.startswith(f"OpenVINO precision {precision} refused: the CPU device here does not offer it")
+        else:
+            assert msg.startswith(f"backend 'openvino' ({precision}) refused: OpenVINO's results on")
+            assert "it needs >= 99.5 % of labels equal (a reduced precision's gate)" in msg
+        return
+    assert b.parity.gate == "agreement" and b.parity.label_agreement >= REDUCED_MIN_AGREEMENT
+
+
+@needs_openvino
+@pytest.mark.parametrize("faster", ["openvino", "onnxruntime"])
+def test_auto_takes_the_faster_and_records_it(untrained_onnx, cache, monkeypatch, faster):
+    _openvino_or_skip(untrained_onnx)  # this host's OpenVINO passes the gate on the model
+    calls = []
+
+    def measure(backends, runs=choice.CHOICE_RUNS):
+        calls.append(sorted(backends))
+        return {name: [10.0, 11.0, 12.0] if name == faster else [20.0, 21.0, 22.0] for name in backends}
+
+    monkeypatch.setattr(choice, "measure", measure)
+    seg = Segmenter(untrained_onnx, device="auto")
+    assert seg.session.name == faster and calls == [["onnxruntime", "openvino"]]
+    sel = seg.session.selection
+    assert sel["source"] == "measured" and sel["chosen"] == faster and sel["figures"][faster]["median_ms"] == 11.0
+    assert sel["reason"] == f"{faster} was faster: median 11.0 ms against 21.0 ms over 3 runs"
+    rec = json.loads(open(sel["record"]).read())
+    assert rec["sha256"] == sha256_file(untrained_onnx) and rec["chosen"] == faster
+    assert rec["host"] == choice.host_identity(rec["host"]["threads"], "f32")
+    assert sel["record"].startswith(str(cache / "openvino" / "choices"))
+
+    monkeypatch.setattr(choice, "measure", _must_not_measure)
+    again = Segmenter(untrained_onnx, device="auto").session
+    assert again.name == faster and again.selection["source"] == "record"
+
+
+@needs_openvino
+def test_auto_keeps_onnxruntime_where_openvino_is_refused(untrained_onnx, small_onnx, cache, monkeypatch):
+    """A refused OpenVINO (a reference of another network stands in for disagreement) is
+    never timed: ONNX Runtime runs, and the record says why."""
+    real = OpenVINOBackend.__init__
+
+    def against_another_network(self, path, device="auto", **kw):
+        real(self, path, device, **{**kw, "reference": OnnxRuntimeBackend(small_onnx, "cpu")})
+
+    monkeypatch.setattr(OpenVINOBackend, "__init__", against_another_network)
+    monkeypatch.setattr(choice, "measure", _must_not_measure)
+    b = open_backend(untrained_onnx, "auto")
+    assert type(b) is OnnxRuntimeBackend and b.selection["chosen"] == "onnxruntime"
+    assert b.selection["reason"].startswith("OpenVINO refused: backend 'openvino' (f32) refused:")
