@@ -1,14 +1,18 @@
 """Peers a user would pick instead of ours, run on the same ONNX file beside it.
 
-``omniunet-bench --peer openvino`` (and ``openvino-f32``) runs OpenVINO's CPU plugin in a
-worker process of its own, interleaved with ours and the baseline, on the same input ours
-runs on, and reports its time and its label agreement with ours (the ONNX Runtime FP32
-graph): a peer that is faster by computing in bf16 is shown with the labels it changes.
-``--peer ort-openvino`` is the runtime's own ``device="openvino"``: a
-:class:`~omniunet_edge.session.ModelSession` on ONNX Runtime's OpenVINO provider (FP32), which
-needs the ``onnxruntime-openvino`` wheel in place of ``onnxruntime``.
+``omniunet-bench --peer openvino`` (and ``openvino-f32``, ``openvino-bf16``) runs OpenVINO's
+CPU plugin in a worker process of its own, interleaved with ours and the baseline, on the same
+input ours runs on, and reports its time and its label agreement with ours (the ONNX Runtime
+FP32 graph): a peer that is faster by computing in bf16 is shown with the labels it changes.
+The model is compiled as the runtime's own OpenVINO backend compiles it
+(:func:`omniunet_edge.backends.openvino.openvino_plan` and ``compile_model``: LATENCY hint,
+the worker's threads), with the peer's precision hint and no compiled-model cache (the
+compile time is reported).
+``--peer ort-openvino`` is the runtime's own ``device="openvino"``: an
+:class:`~omniunet_edge.backends.onnxrt.OnnxRuntimeBackend` on ONNX Runtime's OpenVINO provider
+(FP32), which needs the ``onnxruntime-openvino`` wheel in place of ``onnxruntime``.
 
-OpenVINO is an optional dependency (``pip install '.[peers]' in the omniunet-edge checkout``); where it is
+OpenVINO is an optional dependency (``pip install '.[openvino]' in the omniunet-edge checkout``); where it is
 absent the peer is skipped with one line and the run goes on.
 """
 
@@ -19,11 +23,13 @@ import time
 import traceback
 from dataclasses import dataclass
 
-#: name -> (title, OpenVINO compile properties). The default hint is what a user gets with no
-#: work: bf16 inference on CPUs with AVX-512 BF16 or AMX, f32 elsewhere.
+#: name -> (title, OpenVINO precision hint: "" for OpenVINO's default, None for the runtime's
+#: ONNX Runtime OpenVINO provider). The default hint is what a user gets with no work: bf16
+#: inference on CPUs with AVX-512 BF16 or AMX, f32 elsewhere.
 PEERS = {
-    "openvino": ("OpenVINO CPU, default precision hint", {}),
-    "openvino-f32": ("OpenVINO CPU, INFERENCE_PRECISION_HINT=f32", {"INFERENCE_PRECISION_HINT": "f32"}),
+    "openvino": ("OpenVINO CPU, default precision hint", ""),
+    "openvino-f32": ("OpenVINO CPU, INFERENCE_PRECISION_HINT=f32", "f32"),
+    "openvino-bf16": ("OpenVINO CPU, INFERENCE_PRECISION_HINT=bf16", "bf16"),
     "ort-openvino": ("ONNX Runtime, OpenVINO provider (device='openvino')", None),
 }
 
@@ -46,13 +52,8 @@ def peer_status(name: str) -> PeerStatus:
             return PeerStatus(name, False, f"this onnxruntime has no {OPENVINO} ({PROVIDER_SOURCE[OPENVINO]})")
         return PeerStatus(name, True)
     if importlib.util.find_spec("openvino") is None:
-        return PeerStatus(name, False, "OpenVINO is not installed (pip install '.[peers]' in the omniunet-edge checkout)")
+        return PeerStatus(name, False, "OpenVINO is not installed (pip install '.[openvino]' in the omniunet-edge checkout)")
     return PeerStatus(name, True)
-
-
-def _type_name(t) -> str:
-    """OpenVINO's element type as its short name: "f32", "bf16"."""
-    return getattr(t, "type_name", None) or getattr(t, "get_type_name", lambda: str(t))()
 
 
 def peer_worker(conn, model_path: str, name: str, image, modalities, threads: int) -> None:
@@ -60,19 +61,25 @@ def peer_worker(conn, model_path: str, name: str, image, modalities, threads: in
     if PEERS[name][1] is None:
         return _runtime_peer(conn, model_path, image, modalities, threads)
     try:
-        import openvino as ov
+        from dataclasses import replace
+        from pathlib import Path
 
         from omniunet_edge import contract
+        from omniunet_edge.backends.openvino import compile_model, element_type_name, openvino_plan, openvino_version
+        from omniunet_edge.providers import OpenVINOConfig
 
-        t0 = time.perf_counter()
-        core = ov.Core()
-        props = {"PERFORMANCE_HINT": "LATENCY", "INFERENCE_NUM_THREADS": str(threads), **PEERS[name][1]}
-        compiled = core.compile_model(core.read_model(model_path), "CPU", props)
+        hint = PEERS[name][1]
+        plan = openvino_plan(Path(model_path), OpenVINOConfig(model_cache=False, precision=hint or "f32"),
+                             threads=threads)
+        if not hint:  # OpenVINO's own default
+            plan = replace(plan, properties={k: v for k, v in plan.properties.items()
+                                             if k != "INFERENCE_PRECISION_HINT"})
+        compiled, compile_s = compile_model(plan)
         feeds = {contract.INPUT_IMAGE: image, contract.INPUT_MODALITIES: modalities}
         labels_out = compiled.output(contract.OUTPUT_LABELS)
         request = compiled.create_infer_request()
-        conn.send(("ok", {"compile_s": time.perf_counter() - t0, "version": ov.__version__,
-                          "precision": _type_name(compiled.get_property("INFERENCE_PRECISION_HINT"))}))
+        conn.send(("ok", {"compile_s": compile_s, "version": openvino_version(),
+                          "precision": element_type_name(compiled.get_property("INFERENCE_PRECISION_HINT"))}))
     except Exception:
         conn.send(("error", traceback.format_exc()))
         return

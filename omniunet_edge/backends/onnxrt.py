@@ -110,7 +110,9 @@ class OnnxRuntimeBackend(Backend):
         self.flush_denormals = flush_denormals
         self.tensorrt_plan = (tensorrt_plan(path, tensorrt or TensorRTConfig())
                               if TENSORRT in self.providers_requested else None)
-        provider_args = self._provider_args(cuda or CUDAConfig(), openvino or OpenVINOConfig(), threads)
+        #: The (provider, options) list the session was created with.
+        self.provider_args = provider_args = self._provider_args(cuda or CUDAConfig(), openvino or OpenVINOConfig(),
+                                                                 threads)
         load = self.tensorrt_plan.load_path if self.tensorrt_plan else path
         t0 = time.perf_counter()
         with self._watch_engine_build():
@@ -200,6 +202,11 @@ class OnnxRuntimeBackend(Backend):
     def providers(self) -> list[str]:
         """Providers registered in the session, in priority order."""
         return list(self._session.get_providers())
+
+    @property
+    def inference_session(self):
+        """The ``onnxruntime.InferenceSession`` (it records its node assignment)."""
+        return self._session
 
     def node_assignment(self) -> dict[str, int]:
         """Nodes each provider actually got (empty where onnxruntime cannot tell)."""

@@ -4,14 +4,13 @@ reference, on the same normalised inputs, with one verdict.
 Polygraphy's ``polygraphy run --trt --onnxrt`` idea for this model, without Polygraphy:
 
 1. The model under test is loaded in a :class:`~omniunet_edge.segmenter.Segmenter` on
-   ``device`` (timed: the session build, where TensorRT builds or loads its engine). Its
-   ``session.run`` (the production path, IO binding on a GPU) gives labels and confidence.
-   ``ModelSession.run`` does not return the ``logits`` output, so a second
-   ``onnxruntime.InferenceSession`` on the same file, with the same providers and options
-   (:func:`provider_args`), gives them; on TensorRT it loads the engine the first session
-   built from the engine cache (same options, same cache key).
-2. The reference is ``reference`` (an FP32 export) or the model itself, in an
-   ``onnxruntime.InferenceSession`` on the CPU provider.
+   ``device`` (timed: the backend's build, where TensorRT builds or loads its engine, and
+   where ``device="auto"`` measures the backends: its choice and figures go to the JSON's
+   ``providers.auto_choice``). Its ``session.run`` (the production path, IO binding on a
+   GPU) gives labels and confidence, and the same backend's
+   ``run(..., outputs=["logits"])`` the logits.
+2. The reference is ``reference`` (an FP32 export) or the model itself, in an ONNX
+   Runtime backend on the CPU provider.
 3. Inputs: the built-in sample, the synthetic scenes of the model's rig with the seeds the
    export gate holds out (:data:`SAMPLE_SEEDS`, as ``omniunet_export.precision``'s
    ``synthetic_frames``; random fields of those seeds where the model has no rig), and the
@@ -24,8 +23,8 @@ Polygraphy's ``polygraphy run --trt --onnxrt`` idea for this model, without Poly
 
 What ran here (tests/check/): all of it on the CPU provider, on real FP32, FP16 and INT8
 exports of the reduced architecture and on a graph that outputs NaN. NOT RUN HERE (no GPU):
-the TensorRT and CUDA sessions; :func:`provider_args` for them is tested as data, and the
-TensorRT fallback logic on fake assignment data.
+the TensorRT and CUDA sessions, and the profiled session an onnxruntime without the
+assignment API needs on them; the TensorRT fallback logic runs on fake assignment data.
 
 Over 300 lines because the check's one loop (sessions, the same inputs to both, timing)
 is read best in one place; figures, verdicts and host detection are modules beside it.
@@ -33,11 +32,9 @@ is read best in one place; figures, verdicts and host detection are modules besi
 
 from __future__ import annotations
 
-import inspect
 import logging
 import tempfile
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
@@ -48,7 +45,7 @@ from .. import contract
 from ..calibration import Calibration
 from ..contract import ModelInfo, sha256_file
 from ..errors import InputError, ModelError, OmniUnetError, one_line
-from ..providers import CPU, CUDA, TENSORRT, CUDAConfig, TensorRTConfig, cuda_options, physical_cores, tensorrt_options
+from ..providers import CPU, TensorRTConfig, physical_cores
 from . import assignment as assign
 from .compare import FrameFigures, compare_frame, percentile, summarise
 from .host import detect_host, gpu_memory_mb, paper_figure, peak_rss_mb, versions
@@ -79,38 +76,12 @@ class CheckOptions:
 
 # -- seams to the providers ----------------------------------------------------------------
 
-def provider_args(providers: list[str], model_path: Path, precision: str, *,
-                  tensorrt: TensorRTConfig | None = None, cuda: CUDAConfig | None = None,
-                  trt_version: str | None | Callable[[], str | None] = None) -> list[tuple[str, dict[str, str]]]:
-    """The (provider, options) list of a session on ``model_path`` that matches the
-    Segmenter's: the TensorRT options (:func:`providers.tensorrt_options`, with the model's
-    precision where that function takes one) and the CUDA options of the default configs.
-    Pure data; the TensorRT and CUDA entries are NOT RUN HERE, only built and tested."""
-    out = []
-    for p in providers:
-        if p == TENSORRT:
-            if trt_version is None:
-                from ..providers import tensorrt_version as trt_version
-            version = trt_version() if callable(trt_version) else trt_version
-            cfg = tensorrt or TensorRTConfig()
-            sha = sha256_file(model_path)
-            if "precision" in inspect.signature(tensorrt_options).parameters:
-                opts = tensorrt_options(cfg, sha, version, precision=precision)
-            else:
-                opts = tensorrt_options(cfg, sha, version)
-            out.append((p, opts))
-        elif p == CUDA:
-            out.append((p, cuda_options(cuda or CUDAConfig())))
-        else:
-            out.append((p, {}))
-    return out
-
-
 def open_session(path: Path, providers: list[tuple[str, dict[str, str]]], *, threads: int | None = None,
                  profile_dir: Path | None = None):
     """An ``onnxruntime.InferenceSession`` that records its node assignment (and, with
     ``profile_dir``, profiles: the fallback source on an onnxruntime without the assignment
-    API). Raises ModelError in one line where onnxruntime refuses the file."""
+    API, given the backend's own ``provider_args``). Raises ModelError in one line where
+    onnxruntime refuses the file."""
     import onnxruntime as ort
 
     so = ort.SessionOptions()
@@ -124,6 +95,14 @@ def open_session(path: Path, providers: list[tuple[str, dict[str, str]]], *, thr
         return ort.InferenceSession(str(path), so, providers=providers)
     except Exception as exc:  # onnxruntime raises its own unrelated types
         raise ModelError(one_line(f"cannot load model {path}: {type(exc).__name__}: {exc}")) from None
+
+
+def _run_raw(session, item: Input) -> None:
+    """One run of a raw ``onnxruntime.InferenceSession`` (the profiled one) on an input."""
+    try:
+        session.run(None, _feeds(item[2], item[3]))
+    except Exception as exc:  # onnxruntime's own types
+        raise OmniUnetError(one_line(f"profiled session: inference failed: {type(exc).__name__}: {exc}")) from None
 
 
 def has_assignment_api() -> bool:
@@ -192,11 +171,12 @@ def _feeds(image: np.ndarray, mods: np.ndarray) -> dict[str, np.ndarray]:
     return {contract.INPUT_IMAGE: image, contract.INPUT_MODALITIES: mods}
 
 
-def _run(session, names: list[str], image: np.ndarray, mods: np.ndarray, what: str) -> list[np.ndarray]:
+def _run(backend, names: list[str], image: np.ndarray, mods: np.ndarray, what: str) -> list[np.ndarray]:
     try:
-        return session.run(names, _feeds(image, mods))
-    except Exception as exc:  # onnxruntime's own types
-        raise OmniUnetError(one_line(f"{what}: inference failed: {type(exc).__name__}: {exc}")) from None
+        out = backend.run(image, mods, outputs=names)
+    except OmniUnetError as exc:
+        raise OmniUnetError(one_line(f"{what}: {exc}")) from None
+    return [out[n] for n in names]
 
 
 def _model_dict(path: Path, info: ModelInfo) -> dict:
@@ -216,8 +196,9 @@ def _agreement(frames: list[FrameFigures]) -> tuple[float | None, float | None]:
 def run_check(opts: CheckOptions, *, host_root: Path = Path("/")) -> CheckReport:
     """Run the check. Raises OmniUnetError (one line) for a file or folder that cannot be
     used; a model that runs but misbehaves gives a report whose verdict is ``not fit``."""
+    from ..backends import OWN_PROCESS_FLUSH_DENORMALS
+    from ..backends.onnxrt import OnnxRuntimeBackend
     from ..segmenter import Segmenter
-    from ..session import OWN_PROCESS_FLUSH_DENORMALS
 
     notes: list[str] = []
     cal = Calibration.load(opts.calibration) if opts.calibration else rig_of(Path(opts.model))
@@ -230,24 +211,20 @@ def run_check(opts: CheckOptions, *, host_root: Path = Path("/")) -> CheckReport
     if info.untrained:
         notes.append("UNTRAINED export (random weights): its maps are meaningless; the numerics are still checked")
 
-    # The logits session: same file, same providers and options.
-    # onnxruntime < 1.24 (the Jetson's 1.20) lacks the assignment API: profile instead. That
-    # branch is NOT RUN HERE (the pinned 1.32 has the API); its reader is tested on a real trace.
-    use_api = has_assignment_api()
-    profile_dir = None if use_api or primary == CPU else Path(tempfile.mkdtemp(prefix="omniunet-check-"))
-    args = provider_args(seg.providers, path, info.precision)
-    t0 = time.perf_counter()
-    under = open_session(path, args, threads=opts.threads, profile_dir=profile_dir)
-    logits_build_ms = (time.perf_counter() - t0) * 1e3
-    if under.get_providers()[0] != primary:
-        notes.append(f"the logits session runs on {under.get_providers()[0]}, the Segmenter on {primary}")
+    ort_session = getattr(seg.session, "inference_session", None)  # None: not ONNX Runtime
+    args = getattr(seg.session, "provider_args", None) or [(p, {}) for p in seg.providers]
+    # onnxruntime < 1.24 (the Jetson's 1.20) lacks the assignment API: a profiled session with
+    # the backend's own providers and options, run once, instead. That branch is NOT RUN HERE
+    # (the pinned 1.32 has the API); its reader is tested on a real trace.
+    profile_dir = (None if ort_session is None or has_assignment_api() or primary == CPU
+                   else Path(tempfile.mkdtemp(prefix="omniunet-check-")))
 
     ref_path = Path(opts.reference) if opts.reference is not None else path
     if not ref_path.is_file():
         raise ModelError(f"reference model {ref_path} does not exist" if not ref_path.exists()
                          else f"reference path {ref_path} is not a regular file")
-    ref = open_session(ref_path, [(CPU, {})], threads=opts.threads)
-    ref_info = ModelInfo.from_metadata(ref.get_modelmeta().custom_metadata_map)
+    ref = OnnxRuntimeBackend(ref_path, "cpu", threads=opts.threads)
+    ref_info = ref.info
     if (ref_info.height, ref_info.width, ref_info.n_classes) != (info.height, info.width, info.n_classes):
         raise ModelError(f"reference {ref_path.name} is {ref_info.height}x{ref_info.width} with {ref_info.n_classes}"
                          f" classes; the model {info.height}x{info.width} with {info.n_classes}")
@@ -274,7 +251,7 @@ def run_check(opts: CheckOptions, *, host_root: Path = Path("/")) -> CheckReport
         ms = (time.perf_counter() - t0) * 1e3
         first_run_ms = ms if first_run_ms is None else first_run_ms
         fault = seg.session.output_fault(labels, conf)
-        (logits,) = _run(under, [contract.OUTPUT_LOGITS], image, mods, "logits session")
+        logits = _run(seg.session, [contract.OUTPUT_LOGITS], image, mods, "model under test")[0]
         r_logits, r_labels, r_conf = _run(ref, list(contract.OUTPUT_NAMES), image, mods, "reference")
         fig = compare_frame(source, fid, info.n_classes, ref_labels=r_labels, ref_conf=r_conf, ref_logits=r_logits,
                             labels=labels, conf=conf, logits=logits)
@@ -282,16 +259,19 @@ def run_check(opts: CheckOptions, *, host_root: Path = Path("/")) -> CheckReport
         fig.infer_ms = ms
         frames.append(fig)
 
-    # Node assignment: counts from the Segmenter's session, nodes from the logits session.
+    # Node assignment: counts and nodes from the Segmenter's session (or a profiled one).
     counts = seg.node_assignment()
-    detail = assign.session_assignment(under)
+    detail = assign.session_assignment(ort_session) if ort_session is not None else None
     if detail is None and profile_dir is not None:
+        profiled = open_session(path, args, threads=opts.threads, profile_dir=profile_dir)
+        _run_raw(profiled, inputs[0])
         try:
-            detail = assign.read_profile(under.end_profiling())
+            detail = assign.read_profile(profiled.end_profiling())
         except (OSError, ValueError) as exc:
             notes.append(f"profiling trace unreadable: {one_line(str(exc), 200)}")
     if detail is None:
-        detail = assign.Assignment("unavailable", note="this onnxruntime does not say which provider ran which node")
+        detail = assign.Assignment("unavailable", note="this onnxruntime does not say which provider ran which node"
+                                   if ort_session is not None else f"{primary} runs the whole graph")
     if profile_dir is not None:
         for f in profile_dir.glob("*"):
             f.unlink(missing_ok=True)
@@ -318,15 +298,15 @@ def run_check(opts: CheckOptions, *, host_root: Path = Path("/")) -> CheckReport
     p50 = percentile(times, 50)
     if paper is not None and paper["comparable"] and p50:
         paper["speedup_p50"] = paper["paper_ms"] / p50
-    timing = {"session_build_ms": session_build_ms, "logits_session_build_ms": logits_build_ms,
+    timing = {"session_build_ms": session_build_ms,
               "first_run_ms": first_run_ms, "iterations": opts.iterations,
               "warm_p50_ms": p50, "warm_p99_ms": percentile(times, 99),
               "warm_mean_ms": float(np.mean(times)) if times else None, "warm_max_ms": max(times) if times else None,
-              "what": "ModelSession.run (network only: resize and argmax are in the graph), after one pass over"
+              "what": "Backend.run (network only: resize and argmax are in the graph), after one pass over"
                       " the frames", "paper": paper}
     gpu_mb, gpu_note = gpu_memory_mb()
     memory = {"peak_rss_mb": peak_rss_mb(), "gpu_mb": gpu_mb, "gpu_note": gpu_note,
-              "what": "this process: the model under test, its logits session and the CPU reference"}
+              "what": "this process: the model under test and the CPU reference"}
 
     summary = summarise(frames, names)
     mean, worst = _agreement([f for f in frames if f.source == "sample"])
@@ -352,9 +332,10 @@ def run_check(opts: CheckOptions, *, host_root: Path = Path("/")) -> CheckReport
         model=_model_dict(path, info),
         reference={**_model_dict(ref_path, ref_info), "same_file": opts.reference is None, "provider": CPU},
         device=opts.device,
-        providers={"session": seg.providers, "logits_session": list(under.get_providers()),
-                   "available": list(ort.get_available_providers()),
-                   "options": {p: o for p, o in args}, "tensorrt_fp16": trt_fp16},
+        providers={"session": seg.providers, "backend": seg.session.name,
+                   "auto_choice": seg.session.selection, "available": list(ort.get_available_providers()),
+                   "options": {p: o for p, o in args} if ort_session is not None
+                   else {primary: dict(seg.session.plan.properties)}, "tensorrt_fp16": trt_fp16},
         node_assignment=node_assignment, frames=frames, summary=summary, timing=timing, memory=memory,
         host=host, versions=versions(), criteria=criteria, frames_skipped=skipped, notes=notes,
         created=datetime.now(timezone.utc).isoformat(timespec="seconds"),
@@ -368,4 +349,4 @@ def write_report(report: CheckReport, path: Path) -> None:
 
 
 __all__ = ["DEFAULT_ITERATIONS", "MIN_AGREEMENT", "SAMPLE_SEEDS", "CheckOptions", "folder_inputs", "open_session",
-           "provider_args", "run_check", "sample_inputs", "write_report"]
+           "run_check", "sample_inputs", "write_report"]

@@ -20,7 +20,7 @@ def test_skip_path_is_one_line(small_onnx, monkeypatch, capsys, tmp_path):
                    "--warmup", "0", "--settle", "0", "--json", str(out)])
     err = capsys.readouterr()
     assert rc == 0
-    assert ("omniunet-bench: peer openvino skipped: OpenVINO is not installed (pip install '.[peers]' in the omniunet-edge checkout)"
+    assert ("omniunet-bench: peer openvino skipped: OpenVINO is not installed (pip install '.[openvino]' in the omniunet-edge checkout)"
             in err.err.splitlines())
     rec = BenchRecord.from_json(out.read_text())
     assert rec.peers[0].skipped.startswith("OpenVINO is not installed") and rec.peers[0].stats is None

@@ -2,7 +2,7 @@
 reduced architecture (72x104): FP32 on the CPU is fit to fly; FP16 and INT8 against the FP32
 export give the export gate's own agreement figures; a graph that outputs NaN, a latency
 budget it cannot meet and a bad file are refused. The TensorRT and CUDA sessions are not run
-here (no GPU): their provider options are checked as data."""
+here (no GPU): their provider options are the backend's (tests/runtime/test_engines.py)."""
 
 from __future__ import annotations
 
@@ -17,10 +17,10 @@ import cv2
 import numpy as np
 import pytest
 
-from omniunet_edge.check.run import SAMPLE_SEEDS, provider_args, sample_inputs
+from omniunet_edge.check.run import SAMPLE_SEEDS, sample_inputs
 from omniunet_edge.check.verdict import CheckReport
 from omniunet_edge.cli.check import main
-from omniunet_edge.providers import CPU, CUDA, TENSORRT, CUDAConfig, TensorRTConfig, cuda_options, tensorrt_options
+from omniunet_edge.providers import CPU
 from omniunet_edge.registration import Registrar
 from omniunet_edge.sample import synthetic_scene
 from omniunet_edge.segmenter import Segmenter
@@ -277,25 +277,6 @@ def test_argument_errors_exit_2(argv, capsys):
     with pytest.raises(SystemExit) as exc:
         main(argv)
     assert exc.value.code == 2
-
-
-def test_provider_options_as_data(small_onnx, tmp_path):
-    """NOT RUN HERE on a GPU: the options the logits session would get on TensorRT and CUDA
-    are the Segmenter's own (same engine-cache key, so the engine is loaded, not rebuilt)."""
-    from omniunet_edge.contract import sha256_file
-
-    cfg = TensorRTConfig(cache_dir=tmp_path)
-    args = provider_args([TENSORRT, CUDA, CPU], small_onnx, "fp32", tensorrt=cfg, trt_version="10.3.0")
-    assert [p for p, _ in args] == [TENSORRT, CUDA, CPU]
-    assert args[0][1] == tensorrt_options(cfg, sha256_file(small_onnx), "10.3.0")
-    assert args[0][1]["trt_engine_cache_path"].startswith(str(tmp_path))
-    assert args[1][1] == cuda_options(CUDAConfig()) and args[2][1] == {}
-    int8 = dict(provider_args([TENSORRT], small_onnx, "int8", tensorrt=cfg, trt_version=lambda: "10.3.0"))[TENSORRT]
-    import inspect
-
-    if "precision" in inspect.signature(tensorrt_options).parameters:
-        assert int8 == tensorrt_options(cfg, sha256_file(small_onnx), "10.3.0", precision="int8")
-    assert provider_args([CPU], small_onnx, "fp32") == [(CPU, {})]
 
 
 def test_on_a_fake_jetson_host_the_papers_figure_is_named(small_onnx, tmp_path):
