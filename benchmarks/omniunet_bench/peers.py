@@ -8,7 +8,9 @@ The model is compiled as the runtime's own OpenVINO backend compiles it
 (:func:`omniunet_edge.backends.openvino.openvino_plan` and ``compile_model``: LATENCY hint,
 the worker's threads), with the peer's precision hint and no compiled-model cache (the
 compile time is reported).
-``--peer ort-openvino`` is the runtime's own ``device="openvino"``: an
+``--peer runtime-openvino`` is the runtime's own OpenVINO backend (``backend="openvino"``,
+f32, checked against ONNX Runtime's CPU provider first), as ``device="auto"`` takes it where
+it is faster. ``--peer ort-openvino`` is the runtime's own ``device="openvino"``: an
 :class:`~omniunet_edge.backends.onnxrt.OnnxRuntimeBackend` on ONNX Runtime's OpenVINO provider
 (FP32), which needs the ``onnxruntime-openvino`` wheel in place of ``onnxruntime``.
 
@@ -23,15 +25,18 @@ import time
 import traceback
 from dataclasses import dataclass
 
-#: name -> (title, OpenVINO precision hint: "" for OpenVINO's default, None for the runtime's
-#: ONNX Runtime OpenVINO provider). The default hint is what a user gets with no work: bf16
-#: inference on CPUs with AVX-512 BF16 or AMX, f32 elsewhere.
+#: name -> (title, OpenVINO precision hint: "" for OpenVINO's default, None for one of the
+#: runtime's own backends, :data:`RUNTIME_PEERS`). The default hint is what a user gets with
+#: no work: bf16 inference on CPUs with AVX-512 BF16 or AMX, f32 elsewhere.
 PEERS = {
     "openvino": ("OpenVINO CPU, default precision hint", ""),
     "openvino-f32": ("OpenVINO CPU, INFERENCE_PRECISION_HINT=f32", "f32"),
     "openvino-bf16": ("OpenVINO CPU, INFERENCE_PRECISION_HINT=bf16", "bf16"),
     "ort-openvino": ("ONNX Runtime, OpenVINO provider (device='openvino')", None),
+    "runtime-openvino": ("the runtime's OpenVINO backend (backend='openvino', f32, parity-checked)", None),
 }
+#: The peers that are the runtime's own backends: name -> (backend, device).
+RUNTIME_PEERS = {"ort-openvino": ("onnxruntime", "openvino"), "runtime-openvino": ("openvino", "auto")}
 
 
 @dataclass(frozen=True)
@@ -45,7 +50,7 @@ def peer_status(name: str) -> PeerStatus:
     """Whether ``name`` can run here; the reason when it cannot."""
     if name not in PEERS:
         return PeerStatus(name, False, f"unknown peer {name!r}; peers: {', '.join(PEERS)}")
-    if PEERS[name][1] is None:
+    if name == "ort-openvino":
         from omniunet_edge.providers import OPENVINO, PROVIDER_SOURCE, available_providers
 
         if OPENVINO not in available_providers():
@@ -58,8 +63,8 @@ def peer_status(name: str) -> PeerStatus:
 
 def peer_worker(conn, model_path: str, name: str, image, modalities, threads: int) -> None:
     """One peer in its own process: compile the model, then run it on ``image``."""
-    if PEERS[name][1] is None:
-        return _runtime_peer(conn, model_path, image, modalities, threads)
+    if name in RUNTIME_PEERS:
+        return _runtime_peer(conn, model_path, name, image, modalities, threads)
     try:
         from dataclasses import replace
         from pathlib import Path
@@ -96,17 +101,22 @@ def peer_worker(conn, model_path: str, name: str, image, modalities, threads: in
     _serve(conn, {"run": run, "labels": labels, "info": lambda: {"peak_rss_mb": _peak_rss_mb()}})
 
 
-def _runtime_peer(conn, model_path: str, image, modalities, threads: int) -> None:
-    """``ort-openvino``: the runtime's session on ONNX Runtime's OpenVINO provider."""
+def _runtime_peer(conn, model_path: str, name: str, image, modalities, threads: int) -> None:
+    """``ort-openvino``: the runtime's session on ONNX Runtime's OpenVINO provider;
+    ``runtime-openvino``: the runtime's OpenVINO backend (its parity check included)."""
     try:
         import onnxruntime as ort
 
-        from omniunet_edge.session import ModelSession
+        from omniunet_edge.backends import OWN_PROCESS_FLUSH_DENORMALS, open_backend
+        from omniunet_edge.backends.openvino import openvino_version
 
+        backend, device = RUNTIME_PEERS[name]
         t0 = time.perf_counter()
-        session = ModelSession(model_path, "openvino", threads=threads)
-        conn.send(("ok", {"compile_s": time.perf_counter() - t0, "version": f"via onnxruntime {ort.__version__}",
-                          "precision": "f32"}))
+        session = open_backend(model_path, device, backend, threads=threads,
+                               flush_denormals=OWN_PROCESS_FLUSH_DENORMALS)
+        version = f"via onnxruntime {ort.__version__}" if backend == "onnxruntime" else openvino_version()
+        conn.send(("ok", {"compile_s": time.perf_counter() - t0, "version": version,
+                          "precision": getattr(session, "precision", "f32")}))
     except Exception:
         conn.send(("error", traceback.format_exc()))
         return
