@@ -10,7 +10,7 @@ the worker's threads), with the peer's precision hint and no compiled-model cach
 compile time is reported).
 ``--peer runtime-openvino`` is the runtime's own OpenVINO backend (``backend="openvino"``,
 f32, checked against ONNX Runtime's CPU provider first), as ``device="auto"`` takes it where
-it is faster. ``--peer ort-openvino`` is the runtime's own ``device="openvino"``: an
+it is faster; ``runtime-openvino-bf16`` the same at bf16, behind its agreement gate. ``--peer ort-openvino`` is the runtime's own ``device="openvino"``: an
 :class:`~omniunet_edge.backends.onnxrt.OnnxRuntimeBackend` on ONNX Runtime's OpenVINO provider
 (FP32), which needs the ``onnxruntime-openvino`` wheel in place of ``onnxruntime``.
 
@@ -34,9 +34,11 @@ PEERS = {
     "openvino-bf16": ("OpenVINO CPU, INFERENCE_PRECISION_HINT=bf16", "bf16"),
     "ort-openvino": ("ONNX Runtime, OpenVINO provider (device='openvino')", None),
     "runtime-openvino": ("the runtime's OpenVINO backend (backend='openvino', f32, parity-checked)", None),
+    "runtime-openvino-bf16": ("the runtime's OpenVINO backend, precision='bf16' (agreement-gated)", None),
 }
-#: The peers that are the runtime's own backends: name -> (backend, device).
-RUNTIME_PEERS = {"ort-openvino": ("onnxruntime", "openvino"), "runtime-openvino": ("openvino", "auto")}
+#: The peers that are the runtime's own backends: name -> (backend, device, OpenVINO precision).
+RUNTIME_PEERS = {"ort-openvino": ("onnxruntime", "openvino", "f32"), "runtime-openvino": ("openvino", "auto", "f32"),
+                 "runtime-openvino-bf16": ("openvino", "auto", "bf16")}
 
 
 @dataclass(frozen=True)
@@ -109,10 +111,11 @@ def _runtime_peer(conn, model_path: str, name: str, image, modalities, threads: 
 
         from omniunet_edge.backends import OWN_PROCESS_FLUSH_DENORMALS, open_backend
         from omniunet_edge.backends.openvino import openvino_version
+        from omniunet_edge.providers import OpenVINOConfig
 
-        backend, device = RUNTIME_PEERS[name]
+        backend, device, precision = RUNTIME_PEERS[name]
         t0 = time.perf_counter()
-        session = open_backend(model_path, device, backend, threads=threads,
+        session = open_backend(model_path, device, backend, threads=threads, openvino=OpenVINOConfig(precision=precision),
                                flush_denormals=OWN_PROCESS_FLUSH_DENORMALS)
         version = f"via onnxruntime {ort.__version__}" if backend == "onnxruntime" else openvino_version()
         conn.send(("ok", {"compile_s": time.perf_counter() - t0, "version": version,

@@ -14,7 +14,8 @@ Variants of one FP32 export, each run on ONNX Runtime's CPU provider:
 
 A variant is worth keeping in the export only where its labels stay within the export's
 verification (the contract's parity rule against the export, on seeded frames) and it is
-faster; :func:`measure` gives the figures, ``python -m omniunet_export.ort_fusions MODEL``
+faster (in every interleaved round: on a loaded machine a median moves by more than these
+graphs differ); :func:`measure` gives the figures, ``python -m omniunet_export.ort_fusions MODEL``
 prints them and writes them as JSON. What was measured and decided is in the README's
 benchmark section.
 """
@@ -103,8 +104,12 @@ def measure(model: Path, *, runs: int = 3, threads: int = 2, work: Path | None =
                          within_verification=within and agreement >= contract.PARITY_MIN_AGREEMENT)
     ref = out["export"]["median_ms"]
     for name in out:
+        rounds = [t < e for t, e in zip(times[name], times["export"])]
         out[name]["vs_export"] = out[name]["median_ms"] / ref
-        out[name]["keep"] = name != "export" and out[name]["within_verification"] and out[name]["vs_export"] < 1.0
+        out[name]["faster_every_round"] = name != "export" and all(rounds)
+        # On a loaded machine a median moves by more than these graphs differ: a variant is
+        # kept only where it is faster in every interleaved round, within verification.
+        out[name]["keep"] = out[name]["faster_every_round"] and out[name]["within_verification"]
     return out
 
 

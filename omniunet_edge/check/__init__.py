@@ -24,6 +24,6 @@ Imports numpy and onnxruntime only (no torch, no onnx, no benchmark package: it 
 Jetson's runtime install). What ran here: everything on the CPU provider, on real FP32, FP16
 and INT8 exports of the reduced architecture and a graph that outputs NaN (tests/check/).
 NOT RUN HERE (no GPU): TensorRT and CUDA sessions, nvidia-smi, a Jetson device tree; those
-lines sit behind small seams (``run.provider_args``, ``assignment.from_assignment_info`` /
+lines sit behind small seams (the backend's own ``provider_args``, ``assignment.from_assignment_info`` /
 ``from_profile``, ``host.detect_host`` / ``gpu_memory_from_smi``) tested with fake data.
 """

@@ -1,5 +1,5 @@
 """``omniunet-serve`` whose inference hangs on demand: a stand-in for a hung TensorRT or
-CUDA call. While the file named by $OMNIUNET_TEST_HANG exists, every ``ModelSession.run``
+CUDA call. While the file named by $OMNIUNET_TEST_HANG exists, every ``Backend.run``
 (frames, heartbeats) blocks; once it is removed they go on. Same arguments as
 ``omniunet-serve``. Run as a script by tests/serve; not a test module."""
 
@@ -9,10 +9,10 @@ import os
 import sys
 import time
 
+from omniunet_edge.backends.base import Backend
 from omniunet_edge.cli import serve
-from omniunet_edge.session import ModelSession
 
-_real_run = ModelSession.run
+_real_run = Backend.run  # every backend's (device="auto" may pick OpenVINO's)
 
 
 def _run(self, *args, **kwargs):
@@ -22,7 +22,7 @@ def _run(self, *args, **kwargs):
     return _real_run(self, *args, **kwargs)
 
 
-ModelSession.run = _run
+Backend.run = _run
 
 if __name__ == "__main__":
     sys.exit(serve.main())

@@ -21,7 +21,7 @@ import numpy as np
 from omniunet_edge.serve import protocol
 
 HERE = Path(__file__).parent
-#: Runs omniunet-serve with ModelSession.run blocking while $OMNIUNET_TEST_HANG exists.
+#: Runs omniunet-serve with Backend.run blocking while $OMNIUNET_TEST_HANG exists.
 HANG_LAUNCHER = HERE / "hang_serve.py"
 
 
