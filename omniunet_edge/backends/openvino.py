@@ -16,8 +16,11 @@ contract metadata, the device, and the compile properties:
   is refused (``device="auto"`` then keeps ONNX Runtime).
 - ``PERFORMANCE_HINT=LATENCY`` and ``INFERENCE_NUM_THREADS`` (default the physical cores):
   one frame at a time, as the rover runs.
-- ``CACHE_DIR``: OpenVINO caches the compiled model under :func:`cache.openvino_dir`
-  (keyed by OpenVINO from the model and the properties): a later load skips the compile.
+- ``CACHE_DIR``: OpenVINO caches the compiled model under :func:`cache.openvino_dir`, one
+  folder per precision: a later load skips the compile. OpenVINO 2026.5 keys its blobs
+  without the precision hint: a bf16 compile that found the f32 blob of the same file loaded
+  it and gave NaN logits (0.01 % of labels equal at 720x900; the gate refused it), so the
+  precisions never share a folder.
 - ``CPU_DENORMALS_OPTIMIZATION`` with ``flush_denormals``, as ONNX Runtime's FTZ/DAZ.
 """
 
@@ -85,7 +88,7 @@ def openvino_plan(path: Path, cfg: OpenVINOConfig, *, threads: int | None = None
     props = {"PERFORMANCE_HINT": "LATENCY", "INFERENCE_NUM_THREADS": str(threads or physical_cores()),
              "INFERENCE_PRECISION_HINT": cfg.precision}
     if cfg.model_cache:
-        props["CACHE_DIR"] = str(cfg.cache_dir or openvino_dir())
+        props["CACHE_DIR"] = str((cfg.cache_dir or openvino_dir()) / f"compiled-{cfg.precision}")
     if flush_denormals and cfg.device_type == "CPU":
         props["CPU_DENORMALS_OPTIMIZATION"] = "YES"
     return OpenVINOPlan(path, cfg.device_type, props, cfg.precision, dict(metadata))

@@ -65,9 +65,12 @@ def test_openvino_plan_is_f32_latency_cached_without_openvino(small_onnx, cache,
     monkeypatch.setitem(sys.modules, "openvino", None)  # the plan is file work only
     plan = openvino_plan(small_onnx, OpenVINOConfig(), threads=3, flush_denormals=True)
     assert plan.properties == {"PERFORMANCE_HINT": "LATENCY", "INFERENCE_NUM_THREADS": "3",
-                               "INFERENCE_PRECISION_HINT": "f32", "CACHE_DIR": str(cache / "openvino"),
+                               "INFERENCE_PRECISION_HINT": "f32", "CACHE_DIR": str(cache / "openvino" / "compiled-f32"),
                                "CPU_DENORMALS_OPTIMIZATION": "YES"}
-    assert plan.device == "CPU" and plan.cache_dir == cache / "openvino" and plan.metadata["omniunet.precision"]
+    assert plan.device == "CPU" and plan.cache_dir == cache / "openvino" / "compiled-f32"
+    assert plan.metadata["omniunet.precision"] == "fp32"
+    # OpenVINO's blob cache does not key on the precision hint: each precision has its own folder
+    assert openvino_plan(small_onnx, OpenVINOConfig(precision="bf16")).cache_dir == cache / "openvino" / "compiled-bf16"
     off = openvino_plan(small_onnx, OpenVINOConfig(model_cache=False, precision="bf16"), threads=1)
     assert "CACHE_DIR" not in off.properties and "CPU_DENORMALS_OPTIMIZATION" not in off.properties
     assert off.properties["INFERENCE_PRECISION_HINT"] == "bf16"
@@ -184,11 +187,13 @@ def test_a_reduced_precision_is_explicit_and_gated(untrained_onnx, cache, precis
     import openvino as ov
 
     caps = ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
+    _openvino_or_skip(untrained_onnx)  # the f32 blob in the cache first: it must not be loaded at bf16
     cfg = OpenVINOConfig(precision=precision)
     try:
         b = OpenVINOBackend(untrained_onnx, openvino=cfg)
     except ProviderError as exc:
         msg = str(exc)
+        assert "max |dlogit| nan" not in msg  # what loading the f32 blob at bf16 gave
         if {"bf16": "BF16", "f16": "FP16"}[precision] not in caps:
             assert msg.startswith(f"OpenVINO precision {precision} refused: the CPU device here does not offer it")
         else:
