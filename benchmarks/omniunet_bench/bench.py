@@ -40,7 +40,7 @@ from .records import (
 )
 from .peers import PEERS, peer_status
 from .stats import pair_ratio
-from .workers import Worker, start_ours, start_peer, start_torch
+from .workers import PeerRefused, Worker, start_ours, start_peer, start_torch
 
 SCHEMA = records.SCHEMA  # defined in records; kept here too
 RESULTS = Path(__file__).resolve().parent.parent / "results"
@@ -204,7 +204,11 @@ def _start_peers(opts: Options, ours: Worker, workers: list[Worker], sides: dict
         if not status.available:
             out[name] = {"skipped": status.reason}
             continue
-        w = start_peer(opts.model, name, image, modalities)
+        try:
+            w = start_peer(opts.model, name, image, modalities)
+        except PeerRefused as exc:
+            out[name] = {"skipped": f"refused: {exc}"}
+            continue
         workers.append(w)
         sides[name] = lambda w=w: w.call("run")
         out[name] = {"worker": w, "ready": w.ready, "ours_labels": ours_labels}

@@ -25,6 +25,8 @@ import time
 import traceback
 from dataclasses import dataclass
 
+from omniunet_edge.errors import ProviderError
+
 #: name -> (title, OpenVINO precision hint: "" for OpenVINO's default, None for one of the
 #: runtime's own backends, :data:`RUNTIME_PEERS`). The default hint is what a user gets with
 #: no work: bf16 inference on CPUs with AVX-512 BF16 or AMX, f32 elsewhere.
@@ -87,6 +89,9 @@ def peer_worker(conn, model_path: str, name: str, image, modalities, threads: in
         request = compiled.create_infer_request()
         conn.send(("ok", {"compile_s": compile_s, "version": openvino_version(),
                           "precision": element_type_name(compiled.get_property("INFERENCE_PRECISION_HINT"))}))
+    except ProviderError as exc:  # refused here: the gate, a precision this CPU lacks
+        conn.send(("refused", str(exc)))
+        return
     except Exception:
         conn.send(("error", traceback.format_exc()))
         return
@@ -120,6 +125,9 @@ def _runtime_peer(conn, model_path: str, name: str, image, modalities, threads: 
         version = f"via onnxruntime {ort.__version__}" if backend == "onnxruntime" else openvino_version()
         conn.send(("ok", {"compile_s": time.perf_counter() - t0, "version": version,
                           "precision": getattr(session, "precision", "f32")}))
+    except ProviderError as exc:  # refused here: the gate, a precision this CPU lacks
+        conn.send(("refused", str(exc)))
+        return
     except Exception:
         conn.send(("error", traceback.format_exc()))
         return

@@ -159,6 +159,9 @@ class Worker:
         proc = ctx.Process(target=target, args=(child, *args), daemon=True, name=f"omniunet-bench-{name}")
         proc.start()
         status, payload = parent.recv()
+        if status == "refused":
+            proc.join(5)
+            raise PeerRefused(payload)
         if status != "ok":
             proc.join(5)
             raise WorkerError(f"{name} worker failed to start: {_last_line(payload)}")
@@ -184,6 +187,11 @@ class Worker:
 class WorkerError(BenchError):
     """A worker process failed; the message is the last line of its traceback (the full
     traceback is logged at DEBUG)."""
+
+
+class PeerRefused(WorkerError):
+    """A peer refused to run this model here (the runtime's own gate, a precision the CPU
+    lacks): its one-line reason. The run goes on without it."""
 
 
 def _last_line(tb: str) -> str:
