@@ -72,3 +72,21 @@ def test_runtime_openvino_peer_skips_without_the_provider(small_onnx, monkeypatc
     assert ("omniunet-bench: peer ort-openvino skipped: this onnxruntime has no OpenVINOExecutionProvider (install"
             " onnxruntime-openvino in place of onnxruntime (x86 Linux or Windows))") in capsys.readouterr().err.splitlines()
     assert BenchRecord.from_json(out.read_text()).peers[0].stats is None
+
+
+@pytest.mark.skipif(importlib.util.find_spec("openvino") is None, reason="OpenVINO is not installed here")
+def test_the_runtimes_openvino_backend_runs_or_is_refused_and_the_run_goes_on(small_onnx, tmp_path, capsys):
+    """``--peer runtime-openvino`` is the runtime's own backend, parity gate included: on the
+    rule-weight model OpenVINO's f32 differs from ONNX Runtime's on some hosts (refused: the
+    peer is skipped with the gate's line) and not on others (it runs, labels ours)."""
+    out = tmp_path / "r.json"
+    rc = cli.main(["--device", "cpu", "--model", str(small_onnx), "--peer", "runtime-openvino", "--iterations", "1",
+                   "--warmup", "0", "--settle", "0", "--json", str(out)])
+    assert rc == 0
+    (peer,) = BenchRecord.from_json(out.read_text()).peers
+    if peer.skipped is not None:
+        assert peer.skipped.startswith(f"refused: backend 'openvino' (f32) refused: OpenVINO's results on"
+                                       f" {small_onnx.name} differ from ONNX Runtime CPU's")
+        assert f"omniunet-bench: peer runtime-openvino skipped: {peer.skipped}" in capsys.readouterr().err.splitlines()
+    else:
+        assert peer.precision == "f32" and peer.label_agreement >= 0.999 and peer.stats.n == 1
