@@ -120,8 +120,8 @@ def _runtime_peer(conn, model_path: str, name: str, image, modalities, threads: 
 
         backend, device, precision = RUNTIME_PEERS[name]
         t0 = time.perf_counter()
-        session = open_backend(model_path, device, backend, threads=threads, openvino=OpenVINOConfig(precision=precision),
-                               flush_denormals=OWN_PROCESS_FLUSH_DENORMALS)
+        session = open_backend(model_path, device, backend, threads=threads,
+                               openvino=OpenVINOConfig(precision=precision), flush_denormals=OWN_PROCESS_FLUSH_DENORMALS)
         version = f"via onnxruntime {ort.__version__}" if backend == "onnxruntime" else openvino_version()
         conn.send(("ok", {"compile_s": time.perf_counter() - t0, "version": version,
                           "precision": getattr(session, "precision", "f32")}))

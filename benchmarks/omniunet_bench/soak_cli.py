@@ -60,7 +60,8 @@ def main(argv: list[str] | None = None) -> int:
                   file=sys.stderr)
             return 1
         cal = Calibration.load(args.calibration) if args.calibration else rig_for_model(model)
-        seg = Segmenter(model, device=args.device, calibration=cal, flush_denormals=OWN_PROCESS_FLUSH_DENORMALS)
+        seg = Segmenter(model, device=args.device, backend=args.backend, calibration=cal,
+                        flush_denormals=OWN_PROCESS_FLUSH_DENORMALS)
         if seg.calibration is None:
             print(f"omniunet-soak: no built-in rig crops to {seg.size}; pass --calibration", file=sys.stderr)
             return 2

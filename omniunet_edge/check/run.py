@@ -65,6 +65,7 @@ Input = tuple[str, str, np.ndarray, np.ndarray]  # (source, id, image (1, 5, H, 
 class CheckOptions:
     model: Path
     device: str = "auto"
+    backend: str = "auto"
     reference: Path | None = None
     frames: Path | None = None
     frames_limit: int | None = None
@@ -203,7 +204,7 @@ def run_check(opts: CheckOptions, *, host_root: Path = Path("/")) -> CheckReport
     notes: list[str] = []
     cal = Calibration.load(opts.calibration) if opts.calibration else rig_of(Path(opts.model))
     t0 = time.perf_counter()
-    seg = Segmenter(opts.model, device=opts.device, calibration=cal, threads=opts.threads,
+    seg = Segmenter(opts.model, device=opts.device, backend=opts.backend, calibration=cal, threads=opts.threads,
                     flush_denormals=OWN_PROCESS_FLUSH_DENORMALS)
     session_build_ms = (time.perf_counter() - t0) * 1e3
     info, path = seg.info, Path(seg.model_path)

@@ -56,7 +56,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.json is not None:
             check_output(args.json, (".json",), "--json")
         report = run_check(CheckOptions(
-            model=args.model, device=args.device, reference=args.reference, frames=args.frames,
+            model=args.model, device=args.device, backend=args.backend, reference=args.reference, frames=args.frames,
             frames_limit=args.frames_limit, iterations=args.iterations, budget_ms=args.budget_ms,
             calibration=args.calibration))
         if args.json is not None:

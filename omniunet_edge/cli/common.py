@@ -105,8 +105,15 @@ LOGGERS = ("omniunet_edge", "omniunet_export", "omniunet_bench")
 
 
 def add_device(p: argparse.ArgumentParser, default: str = "auto") -> None:
+    """``--device`` and ``--backend`` (the choices of :data:`backends.BACKENDS`)."""
+    from ..backends import BACKEND_CHOICES, BACKENDS
+
     p.add_argument("--device", default=default, choices=DEVICE_CHOICES,
-                   help="execution provider: auto = TensorRT, then CUDA, then OpenVINO, then CPU (default %(default)s)")
+                   help="execution provider: auto = TensorRT, then CUDA, else the faster CPU engine (measured where"
+                        " OpenVINO is installed), then the OpenVINO provider, then CPU (default %(default)s)")
+    p.add_argument("--backend", default="auto", choices=BACKEND_CHOICES,
+                   help="engine: " + "; ".join(f"{n} = {k.title} ({k.install})" for n, k in BACKENDS.items())
+                        + "; auto = by --device (default %(default)s)")
 
 
 def add_calibration(p: argparse.ArgumentParser) -> None:

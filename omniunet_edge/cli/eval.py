@@ -77,7 +77,8 @@ def main(argv: list[str] | None = None) -> int:
             keep = ",".join(m for m in modalities if f"{m}s/" not in missing)
             raise InputError(f"{args.data} has no {' or '.join(missing)} folder for --modalities"
                              f" {','.join(modalities)}; to score without it, give --modalities {keep}")
-        seg = Segmenter(args.model, device=args.device, flush_denormals=OWN_PROCESS_FLUSH_DENORMALS)
+        seg = Segmenter(args.model, device=args.device, backend=args.backend,
+                        flush_denormals=OWN_PROCESS_FLUSH_DENORMALS)
         ev = evaluate(seg, args.data, split=args.split, modalities=modalities, limit=args.limit, progress=progress)
         extra = {"model": str(args.model), "data": str(args.data), "model_modalities": list(seg.info.modalities),
                  "providers": seg.providers, "untrained": seg.info.untrained}

@@ -195,7 +195,7 @@ def _segmenter(model: Path, args: argparse.Namespace, calibration):
     from ..segmenter import Segmenter
     from ..session import OWN_PROCESS_FLUSH_DENORMALS
 
-    return Segmenter(model, device=args.device, calibration=calibration or rig_for_model(model),
+    return Segmenter(model, device=args.device, backend=args.backend, calibration=calibration or rig_for_model(model),
                      depth_scale=args.depth_scale, flush_denormals=OWN_PROCESS_FLUSH_DENORMALS)
 
 

@@ -120,8 +120,9 @@ def _prebuild(args: argparse.Namespace) -> int:
 
     try:
         cal = Calibration.load(args.calibration) if args.calibration else None
-        seg = Segmenter(args.model, device=args.device, calibration=cal, deadline_ms=args.deadline_ms,
-                        tensorrt=TensorRTConfig(dump_ep_context=True), flush_denormals=OWN_PROCESS_FLUSH_DENORMALS)
+        seg = Segmenter(args.model, device=args.device, backend=args.backend, calibration=cal,
+                        deadline_ms=args.deadline_ms, tensorrt=TensorRTConfig(dump_ep_context=True),
+                        flush_denormals=OWN_PROCESS_FLUSH_DENORMALS)
         first = seg.warmup()
         again = seg.warmup()
     except (OmniUnetError, OSError) as exc:
@@ -142,8 +143,8 @@ def _serve(args: argparse.Namespace, limits, stop: threading.Event) -> int:
     try:
         claim = SocketClaim(args.socket)  # before the model loads: a second instance is refused at once
         cal = Calibration.load(args.calibration) if args.calibration else None
-        seg = Segmenter(args.model, device=args.device, calibration=cal, deadline_ms=args.deadline_ms,
-                        flush_denormals=OWN_PROCESS_FLUSH_DENORMALS)
+        seg = Segmenter(args.model, device=args.device, backend=args.backend, calibration=cal,
+                        deadline_ms=args.deadline_ms, flush_denormals=OWN_PROCESS_FLUSH_DENORMALS)
         if stop.is_set():
             return 0
         serve(seg, args.socket, stop, limits=limits, drain_timeout=args.drain_timeout, claim=claim,
