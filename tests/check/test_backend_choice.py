@@ -53,3 +53,16 @@ def test_auto_writes_its_choice_and_figures(tmp_path, capsys, monkeypatch, small
     assert p["auto_choice"]["figures"]["onnxruntime"]["median_ms"] == 9.0
     assert p["options"]["OpenVINO:CPU"]["INFERENCE_PRECISION_HINT"] == "f32"
     assert d["summary"]["agreement"]["mean"] >= 0.999 and d["verdict"] == "fit to fly"
+
+
+def test_backend_flag_without_openvino_is_one_line(small_onnx, capsys, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "openvino", None)
+    assert main([str(small_onnx), "--backend", "openvino", "--iterations", "1"]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.endswith("backend 'openvino' needs OpenVINO, which is not installed (pip install '.[openvino]' in the"
+                        " omniunet-edge checkout (the openvino package))") and "\n" not in err
+    with pytest.raises(SystemExit) as exc:
+        main([str(small_onnx), "--backend", "tvm"])
+    assert exc.value.code == 2
