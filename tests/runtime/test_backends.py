@@ -228,6 +228,20 @@ def test_auto_takes_the_faster_and_records_it(untrained_onnx, cache, monkeypatch
     again = Segmenter(untrained_onnx, device="auto").session
     assert again.name == faster and again.selection["source"] == "record"
 
+    open(sel["record"], "w").write("{not json")  # a damaged record is measured again, not trusted
+    monkeypatch.setattr(choice, "measure", measure)
+    assert Segmenter(untrained_onnx, device="auto").session.selection["source"] == "measured" and len(calls) == 2
+
+
+def test_the_record_is_keyed_by_what_the_figures_depend_on(tmp_path):
+    (tmp_path / "proc").mkdir()
+    (tmp_path / "proc/cpuinfo").write_text("model name\t: Some Xeon\nflags\t\t: sse avx2 avx512f amx_tile\n")
+    host = choice.host_identity(2, "f32", root=tmp_path)
+    assert host["cpu"] == "Some Xeon" and host["flags"] == ["avx2", "avx512f", "amx_tile"] and host["threads"] == 2
+    keys = {choice.host_key(host), choice.host_key({**host, "threads": 4}), choice.host_key({**host, "flags": []}),
+            choice.host_key({**host, "openvino_precision": "bf16"}), choice.host_key({**host, "openvino": "other"})}
+    assert len(keys) == 5
+
 
 @needs_openvino
 def test_auto_keeps_onnxruntime_where_openvino_is_refused(untrained_onnx, small_onnx, cache, monkeypatch):
