@@ -30,8 +30,8 @@ does not run the network (the published model takes about 1.2 s a frame on a 2-c
 every service and node calls ``warmup()`` before its first frame, and the per-frame check
 covers a Segmenter that was never warmed up.
 
-Its length is the public API's documentation (each entry point says what it takes and
-refuses) and the order of the stages; the stages themselves are the modules above.
+Long because the public API's documentation is here (each entry point says what it takes
+and refuses) and so is the order of the stages; the stages themselves are the modules above.
 """
 
 from __future__ import annotations

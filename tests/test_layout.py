@@ -39,7 +39,6 @@ LONG_MARKER = "Long because"
 #: Emptied as those land.
 LONG_PENDING = {
     "export/omniunet_export/int8_search.py": "#20 (INT8 with NNCF)",
-    "omniunet_edge/segmenter.py": "#22 (backends)",
 }
 
 

@@ -13,16 +13,17 @@ from omniunet_edge.cli.check import main
 from omniunet_edge.providers import CPU
 
 
-def _check(capsys, *argv) -> dict:
-    rc = main([str(a) for a in argv])
+def _check(capsys, *argv, rc: int) -> dict:
+    got = main([str(a) for a in argv])
     out = capsys.readouterr()
-    assert rc == 0, out.out + out.err
+    assert got == rc, out.out + out.err
     return json.loads(open(argv[argv.index("--json") + 1]).read())
 
 
 def test_an_explicit_device_reports_onnxruntime_and_its_options(small_onnx, tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("OMNIUNET_CACHE", str(tmp_path / "cache"))
-    d = _check(capsys, small_onnx, "--device", "cpu", "--iterations", "1", "--json", tmp_path / "c.json")
+    d = _check(capsys, small_onnx, "--device", "cpu", "--iterations", "1", "--json", tmp_path / "c.json",
+               rc=3)  # its own reference on the CPU provider: not verified
     assert d["providers"]["backend"] == "onnxruntime" and d["providers"]["auto_choice"] is None
     assert d["providers"]["options"] == {CPU: {}} and "logits_session" not in d["providers"]
     assert d["summary"]["max_dlogit"] == 0.0  # the logits are the session's own
@@ -46,13 +47,16 @@ def test_auto_writes_its_choice_and_figures(tmp_path, capsys, monkeypatch, small
         pytest.skip(f"OpenVINO refuses this model on this host: {exc}")
     monkeypatch.setattr(choice, "measure", lambda backends, runs=3: {
         n: [5.0] * runs if n == "openvino" else [9.0] * runs for n in backends})
-    d = _check(capsys, model, "--device", "auto", "--iterations", "1", "--json", tmp_path / "c.json")
+    d = _check(capsys, model, "--device", "auto", "--iterations", "1", "--json", tmp_path / "c.json",
+               rc=1)  # UNTRAINED: never fit to fly, whatever the figures
     p = d["providers"]
     assert p["backend"] == "openvino" and p["session"] == ["OpenVINO:CPU"]
     assert p["auto_choice"]["chosen"] == "openvino" and p["auto_choice"]["source"] == "measured"
     assert p["auto_choice"]["figures"]["onnxruntime"]["median_ms"] == 9.0
     assert p["options"]["OpenVINO:CPU"]["INFERENCE_PRECISION_HINT"] == "f32"
-    assert d["summary"]["agreement"]["mean"] >= 0.999 and d["verdict"] == "fit to fly"
+    crit = {c["name"]: c["status"] for c in d["criteria"]}
+    assert d["summary"]["agreement"]["mean"] >= 0.999 and crit["agreement"] == "passed"  # measured: OpenVINO vs CPU
+    assert d["verdict"] == "not fit" and [c.split(":")[0] for c in d["failed"]] == ["trained"]
 
 
 def test_backend_flag_without_openvino_is_one_line(small_onnx, capsys, monkeypatch):
