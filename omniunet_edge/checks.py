@@ -308,6 +308,9 @@ def check_tensor(image: object, modalities: object, size: tuple[int, int],
     want = "modalities must be 3 weights in [0, 1] with RGB > 0 (1: sensor on, 0: off)"
     if isinstance(modalities, (str, bytes)) or (isinstance(modalities, np.ndarray) and modalities.dtype.kind not in "biuf"):
         raise InputError(f"{want}, got {describe(modalities)}")
+    # The shape before any copy: a broadcast view of 2^44 elements is a few bytes until copied.
+    if isinstance(modalities, np.ndarray) and modalities.shape != (len(contract.MODALITIES),):
+        raise InputError(f"{want}, got {describe(modalities)}")
     try:
         with np.errstate(over="ignore", invalid="ignore"):
             weights = np.array(np.ma.getdata(modalities), dtype=np.float32)

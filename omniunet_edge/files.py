@@ -15,6 +15,7 @@ own error type with its own subject ("rgb file x.png", "calibration rig.json").
 
 from __future__ import annotations
 
+import errno
 import os
 import stat
 import tempfile
@@ -54,9 +55,13 @@ def open_regular(path: str | Path) -> tuple[int, os.stat_result]:
     try:
         fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
     except FileNotFoundError:
-        raise FileRefused("does not exist") from None
-    except (OSError, ValueError) as exc:  # ValueError: a NUL byte in the name
-        raise FileRefused(f"cannot be opened: {getattr(exc, 'strerror', None) or exc}") from None
+        raise FileRefused("is a dangling symbolic link" if os.path.islink(path) else "does not exist") from None
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            raise FileRefused("is a symbolic link loop") from None
+        raise FileRefused(f"cannot be opened: {exc.strerror or exc}") from None
+    except ValueError as exc:  # a NUL byte in the name
+        raise FileRefused(f"cannot be opened: {exc}") from None
     try:
         st = os.fstat(fd)
         if not stat.S_ISREG(st.st_mode):
@@ -128,3 +133,64 @@ def write_atomic(path: str | Path, data: bytes | str | Callable[[BinaryIO], None
         if tmp is not None:
             Path(tmp).unlink(missing_ok=True)
     return path
+
+
+def entry_problem(path: str | Path) -> str | None:
+    """Why ``path`` is no regular file, without opening it: None for a regular file (or a
+    link to one), else a phrase after its name: "does not exist", "is a dangling symbolic
+    link", "is a symbolic link loop", "is not a regular file (a FIFO)", ..."""
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        return "is a dangling symbolic link" if os.path.islink(path) else "does not exist"
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            return "is a symbolic link loop"
+        return f"cannot be examined: {exc.strerror or exc}"
+    except ValueError as exc:  # a NUL byte in the name
+        return f"cannot be examined: {exc}"
+    return None if stat.S_ISREG(st.st_mode) else f"is not a regular file ({file_kind(st.st_mode)})"
+
+
+def check_regular(path: str | Path) -> None:
+    """Refuse anything but a regular file (or a link to one), without opening it.
+
+    Raises:
+        FileRefused: as :func:`entry_problem` says.
+    """
+    problem = entry_problem(path)
+    if problem is not None:
+        raise FileRefused(problem)
+
+
+def within(path: str | Path, root: str | Path) -> bool:
+    """Whether ``path`` resolves (links followed as far as they exist) to ``root`` or into it."""
+    p, r = Path(os.path.realpath(path)), Path(os.path.realpath(root))
+    return p == r or r in p.parents
+
+
+def check_output_place(path: str | Path, what: str = "folder") -> None:
+    """Refuse an output ``path`` (an existing folder written into, or a ``what`` still to be
+    made, its missing parents made with it) that cannot be written: a dangling link in its
+    place, a parent that is a file, or a folder (``path`` itself, else its nearest existing
+    ancestor) that refuses a new entry. The last is
+    tried for real (an empty temporary folder made and removed there), so a read-only mount
+    or missing permission is found before any slow work, whoever runs it.
+
+    Raises:
+        FileRefused: why, as a phrase after the path.
+    """
+    path = Path(path)
+    if os.path.islink(path) and not path.exists():
+        raise FileRefused(f"is a dangling symbolic link (to {os.readlink(path)}); remove it or name another {what}")
+    ancestor = path if path.is_dir() else path.parent
+    while not (ancestor.exists() or ancestor.is_symlink()):
+        if ancestor == ancestor.parent:
+            break
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        raise FileRefused(f"cannot be made: {ancestor} is not a folder")
+    try:
+        os.rmdir(tempfile.mkdtemp(prefix=".omniunet-probe.", dir=ancestor))
+    except OSError as exc:
+        raise FileRefused(f"cannot be made: folder {ancestor} is not writable ({exc.strerror or exc})") from None

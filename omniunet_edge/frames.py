@@ -139,7 +139,7 @@ def _image_shape(data: bytes) -> tuple[int, int] | None:
     return None
 
 
-def _read_image(path: Path, what: str, data: bytes) -> NDArray:
+def _read_image(path: Path | str, what: str, data: bytes) -> NDArray:
     """Decode PNG/JPEG/TIFF bytes (header size checked first); colour stays BGR(A)."""
     shape = _image_shape(data)
     if shape is None:
@@ -149,6 +149,19 @@ def _read_image(path: Path, what: str, data: bytes) -> NDArray:
     if img is None or img.size == 0:
         raise InputError(f"cannot decode {what} {path} (truncated or corrupt?)")
     return img
+
+
+def decode_image(data: bytes, what: str) -> NDArray:
+    """PNG/JPEG/TIFF bytes held in memory (a ROS CompressedImage), decoded as a file is in
+    :func:`read_frame`: the size read from the header and bounded before decoding. Colour
+    stays BGR(A), as OpenCV decodes it.
+
+    Raises:
+        InputError: not one of those formats, a damaged header, too large, or undecodable.
+    """
+    if len(data) > MAX_FRAME_BYTES:
+        raise InputError(f"{what} holds {len(data)} bytes; a frame is at most {MAX_FRAME_BYTES}")
+    return _read_image("(message data)", what, data)
 
 
 def read_frame(path: Path, kind: str) -> NDArray:

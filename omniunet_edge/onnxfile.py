@@ -18,6 +18,8 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import BinaryIO
 
+from .files import FileRefused, open_regular
+
 _MODEL_GRAPH, _MODEL_METADATA = 7, 14
 _GRAPH_NODE = 1
 _NODE_NAME, _NODE_OP = 3, 4
@@ -100,6 +102,21 @@ def _fields(buf: memoryview):
         yield number, wire, value
 
 
+def _open(path: str | Path) -> BinaryIO:
+    """``path`` opened for reading once it is known to be a regular file: opened with
+    ``O_NONBLOCK`` and checked with ``fstat`` first (:func:`omniunet_edge.files.open_regular`),
+    so a FIFO or a device is refused at once instead of blocking the reader.
+
+    Raises:
+        OSError: missing, unreadable, or not a regular file.
+    """
+    try:
+        fd, _st = open_regular(path)
+    except FileRefused as exc:
+        raise OSError(f"{path} {exc.reason}") from None
+    return os.fdopen(fd, "rb")
+
+
 def _text(value: memoryview) -> str:
     return bytes(value).decode("utf-8", "replace")
 
@@ -108,11 +125,12 @@ def graph_op_types(path: str | Path) -> dict[str, str]:
     """Node name -> op type of the main graph (nodes without a name are left out).
 
     Raises:
-        OSError: the file cannot be read.
+        OSError: the file cannot be read, or is no regular file (a FIFO is never opened
+            blocking).
         ValueError: it is not a protobuf message.
     """
     out: dict[str, str] = {}
-    with Path(path).open("rb") as f:
+    with _open(path) as f:
         graphs = [memoryview(g) for g in _top_level(f, _MODEL_GRAPH)]
     for graph in graphs:
         for gnum, gwire, node in _fields(graph):
@@ -133,11 +151,12 @@ def metadata(path: str | Path) -> dict[str, str]:
     """The model's ``metadata_props`` as a dict.
 
     Raises:
-        OSError: the file cannot be read.
+        OSError: the file cannot be read, or is no regular file (a FIFO is never opened
+            blocking).
         ValueError: it is not a protobuf message.
     """
     out: dict[str, str] = {}
-    with Path(path).open("rb") as f:
+    with _open(path) as f:
         entries = list(_top_level(f, _MODEL_METADATA))
     for entry in entries:
         key = value = ""

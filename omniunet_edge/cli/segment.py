@@ -104,8 +104,21 @@ def check_outputs(args: argparse.Namespace) -> None:
     if args.figure is not None:
         check_output(args.figure, IMAGE_OUTPUTS, "--figure")
     check_distinct({"-o": args.output, "--figure": args.figure})
+    check_not_inputs(args)
     if args.mask is not None and not (args.mask.exists() or args.mask.is_symlink()):
         raise InputError(f"mask file {args.mask} does not exist")
+
+
+def check_not_inputs(args: argparse.Namespace) -> None:
+    """Refuse an output that resolves onto an input file (``-o rgb.png --rgb rgb.png``)."""
+    from ..files import within
+
+    inputs = {"--rgb": args.rgb, "--depth": args.depth, "--thermal": args.thermal, "--mask": args.mask,
+              "--model": args.model, "--calibration": args.calibration}
+    for flag, out in (("-o", args.output), ("--figure", args.figure)):
+        for name, path in inputs.items():
+            if out is not None and path is not None and within(out, path):
+                raise InputError(f"{flag} {out} is the input {name} {path}: the run would overwrite what it reads")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,21 +1,37 @@
 """Replay a ROS 2 bag through a Segmenter and record the node's outputs in a new bag.
 
-Reads rosbag2 recordings (sqlite3 or MCAP storage) with the ``rosbags`` library, pure Python:
-no ROS installation is needed. The colour, aligned depth and thermal topics (defaults: the
-drivers', :data:`~omniunet_edge.ros.messages.DRIVER_TOPICS`) are paired by header stamp as
-the node pairs them (:mod:`.sync`), converted by the node's own message layer
-(:mod:`omniunet_edge.ros.messages`), segmented, and written with the node's output topics:
-``raw_segmentation_mask`` (mono8), ``colored_segmentation_mask`` (rgb8), ``confidence``
-(32FC1), ``cost_map`` (32FC1) and ``/diagnostics``, each stamped with the colour frame's
-header and recorded at the colour message's bag time. A frame that fails is reported on
-``/diagnostics`` (ERROR) and in the summary, never the end of the run.
+Reads rosbag2 recordings (sqlite3 or MCAP storage: the bag folder, or its ``.mcap``/``.db3``
+file) with the ``rosbags`` library, pure Python: no ROS installation is needed. The colour
+(``sensor_msgs/Image``, or ``CompressedImage`` jpeg/png), aligned depth and thermal topics
+(defaults: the drivers', :data:`~omniunet_edge.ros.messages.DRIVER_TOPICS`) are paired by
+header stamp as the node pairs them (:mod:`.sync`), converted by the node's own message
+layer (:mod:`omniunet_edge.ros.messages`), segmented, and written as ``ros2 bag record``
+would store the node's outputs: its relative topics resolved under ``namespace`` (default
+the root, as ``deploy/ros2`` launches it: ``/raw_segmentation_mask`` (mono8),
+``/colored_segmentation_mask`` (rgb8), ``/confidence`` and ``/cost_map`` (32FC1),
+``/camera_info`` (the cropped images' geometry, :func:`~omniunet_edge.ros.messages.camera_info`))
+and ``/diagnostics``, each stamped with the colour frame's header and recorded at the colour
+message's bag time. An untrained model's every status is WARN and names the model's sha256,
+as the images' banner does.
+
+What cannot be used is reported and skipped, never the end of the run: a frame that fails
+(``/diagnostics`` ERROR, ``failed``), a message that does not decode (``damaged``: topic, bag
+time, reason). Damage at the storage level (a truncated or garbled sqlite3/MCAP file, or
+fewer messages than its index lists) refuses the bag before anything is written, or with
+``salvage`` segments what came before it and returns ``complete=False``. An output that
+cannot be completed is removed. Every file is checked to be a regular file (with ``stat``)
+before rosbags opens it, and ``-o`` inside the input is refused before anything is read.
 
 Two passes over the input: the first reads the stamps, the second segments, keeping only
-the messages of the sets not yet complete, so memory does not grow with the recording.
+the messages of the sets not yet complete, so memory does not grow with the recording. Both
+decode through :func:`.bagfile.decode`, so the arrival ordinals that pair the sets count the
+same messages.
 """
 
 from __future__ import annotations
 
+import os
+import shutil
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,6 +39,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
+from ..contract import sha256_file
 from ..errors import InputError, OmniUnetError, one_line
 from ..ros.messages import (
     DIAGNOSTIC_NAME,
@@ -31,21 +48,37 @@ from ..ros.messages import (
     OUTPUT_TOPICS,
     SYNC_SLOP_S,
     THERMAL_TIMEOUT_S,
+    TOPIC_CAMERA_INFO,
     TOPIC_DIAGNOSTICS,
+    camera_info,
     colour_frame,
+    compressed_colour_frame,
     depth_frame,
     diagnostic,
     output_images,
+    resolve_topic,
     stamp_seconds,
     thermal_frame,
+)
+from .bagfile import (
+    CAMERA_INFO,
+    COMPRESSED_IMAGE,
+    DIAGNOSTIC_ARRAY,
+    IMAGE,
+    SENSOR_TYPES,
+    Stream,
+    check_bag_path,
+    check_output_bag,
+    decode,
+    decode_errors,
 )
 from .sync import synchronise
 
 #: rosbag2 storage plugins by name.
 STORAGES = ("sqlite3", "mcap")
-IMAGE = "sensor_msgs/msg/Image"
-DIAGNOSTIC_ARRAY = "diagnostic_msgs/msg/DiagnosticArray"
 SENSORS = ("rgb", "depth", "thermal")
+#: Entries of a summary's lists kept in ``to_dict`` (the counts are always whole).
+LIST_CAP = 100
 
 
 def _rosbags():
@@ -59,45 +92,44 @@ def _rosbags():
 
 @dataclass
 class BagSummary:
-    """What a replay read, paired, segmented and wrote."""
+    """What a replay read, paired, segmented and wrote, and what it could not use."""
 
-    read: dict[str, int] = field(default_factory=dict)  # messages per sensor
+    read: dict[str, int] = field(default_factory=dict)  # decodable messages per sensor
     synchronised: int = 0
     segmented: int = 0
     flagged: int = 0  # segmented with a degraded-input flag
     failed: list[tuple[float, str]] = field(default_factory=list)  # (stamp, reason)
     dropped: list[tuple[float, str]] = field(default_factory=list)
+    damaged: list[tuple[str, int, str]] = field(default_factory=list)  # (topic, bag time ns, reason)
+    #: sensor -> colour stamps of the sets that ran without it (a sensor dropping out mid-run)
+    without: dict[str, list[float]] = field(default_factory=dict)
     latency_ms: list[float] = field(default_factory=list)
     written: dict[str, int] = field(default_factory=dict)  # messages per output topic
+    complete: bool = True  # False: storage damage ended the read (``salvage``)
+    storage_error: str | None = None
 
     def to_dict(self) -> dict:
         lat = np.asarray(self.latency_ms, np.float64)
         return {
             "read": self.read, "synchronised": self.synchronised, "segmented": self.segmented,
             "flagged": self.flagged, "failed": len(self.failed), "dropped": len(self.dropped),
+            "damaged": len(self.damaged), "complete": self.complete, "storage_error": self.storage_error,
+            "without": {s: len(v) for s, v in self.without.items()},
             "mean_latency_ms": float(lat.mean()) if lat.size else None,
             "written": self.written,
             "failures": [{"stamp": s, "reason": r} for s, r in self.failed],
-            "drops": [{"stamp": s, "reason": r} for s, r in self.dropped[:100]],
+            "drops": [{"stamp": s, "reason": r} for s, r in self.dropped[:LIST_CAP]],
+            "damage": [{"topic": t, "bag_time_ns": n, "reason": r} for t, n, r in self.damaged[:LIST_CAP]],
         }
 
     def line(self) -> str:
         d = self.to_dict()
         lat = f"{d['mean_latency_ms']:.1f} ms" if d["mean_latency_ms"] is not None else "-"
+        gaps = "".join(f", without {s} {len(v)}" for s, v in self.without.items() if v)
         return (f"read {', '.join(f'{k} {v}' for k, v in self.read.items())}; synchronised {self.synchronised},"
                 f" segmented {self.segmented}, flagged {self.flagged}, failed {d['failed']},"
-                f" dropped {d['dropped']}; mean latency {lat}")
-
-
-def check_output_bag(path: Path) -> None:
-    if path.exists():
-        raise InputError(f"output bag {path} exists already; rosbag2 writes a new folder")
-    if not path.parent.is_dir():
-        raise InputError(f"output bag {path}: folder {path.parent} does not exist")
-
-
-def _storage_of(reader_path: Path) -> str:
-    return "mcap" if any(p.suffix == ".mcap" for p in reader_path.iterdir()) else "sqlite3"
+                f" dropped {d['dropped']}, damaged {d['damaged']}{gaps}; mean latency {lat}"
+                + ("" if self.complete else f"; INCOMPLETE: {self.storage_error}"))
 
 
 def replay_bag(
@@ -106,122 +138,250 @@ def replay_bag(
     out_bag: str | Path,
     *,
     topics: Mapping[str, str] | None = None,
+    modalities: Iterable[str] = SENSORS,
     storage: str | None = None,
+    namespace: str = "/",
     slop_s: float = SYNC_SLOP_S,
     thermal_timeout_s: float = THERMAL_TIMEOUT_S,
     thermal_scale: tuple[float, float] = OPTRIS_16BIT,
     void_cost: float | None = None,
+    salvage: bool = False,
+    max_damaged: int | None = None,
     on_frame: Callable[[object, tuple, bool], None] | None = None,
     progress: Callable[[Iterable], Iterable] | None = None,
+    warn: Callable[[str], None] | None = None,
 ) -> BagSummary:
     """Segment every synchronised set of ``in_bag`` with ``seg`` (a Segmenter with a
     calibration: the frames are raw) and write the node's outputs to ``out_bag``.
 
     Args:
         topics: sensor ("rgb", "depth", "thermal") -> topic; missing ones take the defaults.
+        modalities: the sensors to read (default all three; rgb and depth always). One
+            asked for and absent for the whole bag is an error; leave it out to run without.
         storage: "sqlite3" or "mcap" for the output; default the input's.
+        namespace: the node's namespace the output topics resolve under (default the root).
+        salvage: on storage damage, segment the messages before it (``complete=False``)
+            instead of refusing the bag.
+        max_damaged: refuse the bag when more messages than this do not decode (the wrong
+            bag, or garbage); default no limit.
         on_frame: called with (result, (rgb, depth, thermal), False) for each segmented
             set (the video writer).
         progress: wraps the list of synchronised sets (a progress bar).
+        warn: called once with a line for each thing worth saying during the run (a
+            sensor dropping out, damaged messages).
 
     Raises:
-        InputError: the bag cannot be read, lacks the colour or depth topic, or the output
-            bag exists already.
+        InputError: the bag cannot be read, is damaged at the storage level (without
+            ``salvage``), lacks a topic asked for, has one of a type it cannot read, or the
+            output bag exists already, lies in the input or cannot be written.
     """
     Reader, Writer, StoragePlugin, ts = _rosbags()
     in_bag, out_bag = Path(in_bag), Path(out_bag)
     topics = {**DRIVER_TOPICS, **(topics or {})}
-    check_output_bag(out_bag)
-    if not in_bag.exists():
-        raise InputError(f"bag {in_bag} does not exist")
+    mods = tuple(m for m in SENSORS if m in set(modalities))
+    if set(modalities) - set(SENSORS) or not {"rgb", "depth"} <= set(mods):
+        raise InputError(f"a bag replay reads rgb and depth (the node pairs colour with depth) and, if asked,"
+                         f" thermal; got modalities {','.join(modalities)}")
+    if seg.calibration is None:
+        raise InputError("a bag holds raw frames: the Segmenter needs a calibration")
+    out_names = {t: resolve_topic(t, namespace) for t in (*OUTPUT_TOPICS, TOPIC_CAMERA_INFO, TOPIC_DIAGNOSTICS)}
+    check_output_bag(out_bag, in_bag)
+    source, in_storage = check_bag_path(in_bag)
+    say = warn or (lambda line: None)
     summary = BagSummary()
     try:
-        reader = Reader(in_bag)
+        reader = Reader(source)
         reader.open()
     except Exception as exc:  # rosbags raises its own reader errors
         raise InputError(one_line(f"cannot read bag {in_bag}: {type(exc).__name__}: {exc}")) from None
     try:
-        conns = {s: [c for c in reader.connections if c.topic == topics[s]] for s in SENSORS}
-        for s in ("rgb", "depth"):
-            if not conns[s]:
-                raise InputError(f"bag {in_bag} has no topic {topics[s]} ({s}); it has"
-                                 f" {sorted({c.topic for c in reader.connections})}")
+        conns = _connections(reader, topics, mods, in_bag)
         by_conn = {c.id: s for s, cs in conns.items() for c in cs}
         wanted = [c for cs in conns.values() for c in cs]
-        # Pass 1: header stamps, per sensor, in arrival order.
-        stamps: dict[str, list[float]] = {s: [] for s in SENSORS}
-        for conn, _t, raw in reader.messages(connections=wanted):
-            msg = ts.deserialize_cdr(raw, conn.msgtype)
+        errors = decode_errors()
+        # Pass 1: header stamps, per sensor, in arrival order (decodable messages only).
+        stamps: dict[str, list[float]] = {s: [] for s in mods}
+        stream = Stream(reader, wanted)
+        per_conn = {c.id: 0 for c in wanted}
+        for conn, t, raw in stream:
+            per_conn[conn.id] += 1
+            msg, why = decode(ts, conn.msgtype, raw, errors)
+            if msg is None:
+                summary.damaged.append((conn.topic, int(t), why))
+                if max_damaged is not None and len(summary.damaged) > max_damaged:
+                    raise InputError(one_line(f"bag {in_bag}: more than {max_damaged} messages do not decode (the"
+                                              f" first on {summary.damaged[0][0]}: {summary.damaged[0][2]}): is it"
+                                              " the right bag?"))
+                continue
             stamps[by_conn[conn.id]].append(stamp_seconds(msg.header))
+        error = stream.error or _short(wanted, per_conn)
+        if error is not None:
+            if not salvage:
+                raise InputError(one_line(f"bag {in_bag} is damaged: {error}; nothing was written (--salvage"
+                                          f" segments the {stream.count} messages before the damage)"))
+            summary.complete, summary.storage_error = False, error
+            say(f"bag {in_bag} is damaged after {stream.count} messages: {error}; segmenting those")
         summary.read = {s: len(v) for s, v in stamps.items()}
+        for s in mods:
+            if not stamps[s]:
+                raise InputError(f"bag {in_bag}: no {s} message on {topics[s]} could be decoded"
+                                 f" ({sum(1 for d in summary.damaged if d[0] == topics[s])} damaged)")
+        if summary.damaged:
+            t0, n0, r0 = summary.damaged[0]
+            say(f"{len(summary.damaged)} damaged messages skipped (the first on {t0} at bag time {n0} ns: {r0})")
+        for s in SENSORS:
+            stamps.setdefault(s, [])
         order = {s: sorted(range(len(v)), key=v.__getitem__) for s, v in stamps.items()}
         sorted_stamps = {s: [stamps[s][i] for i in order[s]] for s in SENSORS}
         matches, dropped = synchronise(sorted_stamps["rgb"], sorted_stamps["depth"], sorted_stamps["thermal"],
-                                       slop_s, thermal_timeout_s)
+                                       slop_s, thermal_timeout_s if "thermal" in mods else 0.0)
         summary.synchronised = len(matches)
         summary.dropped = [(sorted_stamps["rgb"][d.colour], d.reason) for d in dropped]
+        if "thermal" in mods:
+            summary.without["thermal"] = [sorted_stamps["rgb"][m.colour] for m in matches if m.thermal is None]
+            gone = summary.without["thermal"]
+            if gone:
+                say(f"thermal missing for {len(gone)} of {len(matches)} sets (stamps {gone[0]:.3f} to {gone[-1]:.3f} s):"
+                    " they ran on colour and depth (flagged thermal_absent)")
         # Arrival ordinal per sensor of each set's messages.
         sets = [{"rgb": order["rgb"][m.colour], "depth": order["depth"][m.depth],
                  **({"thermal": order["thermal"][m.thermal]} if m.thermal is not None else {})} for m in matches]
         owner = {(s, k): n for n, st in enumerate(sets) for s, k in st.items()}
-        plugin = StoragePlugin.MCAP if (storage or _storage_of(in_bag)) == "mcap" else StoragePlugin.SQLITE3
-        with Writer(out_bag, version=9, storage_plugin=plugin) as writer:
-            out_conns = {t: writer.add_connection(t, IMAGE, typestore=ts) for t in OUTPUT_TOPICS}
-            out_conns[TOPIC_DIAGNOSTICS] = writer.add_connection(TOPIC_DIAGNOSTICS, DIAGNOSTIC_ARRAY, typestore=ts)
-            summary.written = {t: 0 for t in out_conns}
-            pending: dict[int, dict[str, tuple[object, int]]] = {}
-            seen = {s: 0 for s in SENSORS}
-            bar = iter(progress(range(len(sets)))) if progress else None
-            for conn, t, raw in reader.messages(connections=wanted):
-                s = by_conn[conn.id]
-                k, seen[s] = seen[s], seen[s] + 1
-                n = owner.get((s, k))
-                if n is None:
-                    continue
-                pending.setdefault(n, {})[s] = (ts.deserialize_cdr(raw, conn.msgtype), t)
-                if len(pending[n]) == len(sets[n]):
-                    _segment_one(seg, pending.pop(n), writer, out_conns, ts, summary, thermal_scale, void_cost, on_frame)
-                    if bar is not None:
-                        next(bar, None)
+        plugin = StoragePlugin.MCAP if (storage or in_storage) == "mcap" else StoragePlugin.SQLITE3
+        untrained = sha256_file(seg.model_path) if seg.info.untrained else None
+        out = _Output(ts, seg, out_names, summary, thermal_scale, void_cost, untrained)
+        existed = os.path.lexists(out_bag)  # only a bag this run makes is removed
+        try:
+            with Writer(out_bag, version=9, storage_plugin=plugin) as writer:
+                out.open(writer)
+                pending: dict[int, dict[str, tuple[object, int, str]]] = {}
+                seen = {s: 0 for s in SENSORS}
+                bar = iter(progress(range(len(sets)))) if progress else None
+                if bar is not None:
+                    next(bar, None)
+                again = Stream(reader, wanted, limit=stream.count)
+                for conn, t, raw in again:
+                    msg, _why = decode(ts, conn.msgtype, raw, errors)
+                    if msg is None:
+                        continue  # counted in pass 1
+                    s = by_conn[conn.id]
+                    k, seen[s] = seen[s], seen[s] + 1
+                    n = owner.get((s, k))
+                    if n is None:
+                        continue
+                    pending.setdefault(n, {})[s] = (msg, t, conn.msgtype)
+                    if len(pending[n]) == len(sets[n]):
+                        out.segment(pending.pop(n), on_frame)
+                        if bar is not None:
+                            next(bar, None)
+                if again.error is not None:
+                    raise InputError(one_line(f"bag {in_bag} could not be read again: {again.error}"))
+        except BaseException as exc:
+            if not existed:
+                shutil.rmtree(out_bag, ignore_errors=True)
+            if isinstance(exc, Exception) and not isinstance(exc, OmniUnetError):
+                raise InputError(one_line(f"cannot write bag {out_bag} ({type(exc).__name__}: {exc});"
+                                          " the partial bag was removed")) from None
+            raise
     finally:
         reader.close()
     return summary
 
 
-def _segment_one(seg, msgs, writer, out_conns, ts, summary: BagSummary, thermal_scale, void_cost, on_frame) -> None:
-    colour, bag_time = msgs["rgb"]
-    header = colour.header
-    stamp = stamp_seconds(header)
-    try:
-        frames = (colour_frame(colour), depth_frame(msgs["depth"][0]),
-                  thermal_frame(msgs["thermal"][0], thermal_scale) if "thermal" in msgs else None)
-        result = seg.segment(*frames)
-    except OmniUnetError as exc:  # a bad frame: reported, the replay goes on
-        summary.failed.append((stamp, str(exc)))
-        _write(writer, out_conns[TOPIC_DIAGNOSTICS], bag_time,
-               _diagnostic_array(ts, diagnostic(None, seg.stats(), error=str(exc)), header, seg.providers[0]),
-               DIAGNOSTIC_ARRAY, ts, summary)
-        return
-    summary.segmented += 1
-    summary.flagged += bool(result.flags)
-    summary.latency_ms.append(result.timings["total"])
-    for topic, msg in output_images(result, header, _blank_image, void_cost).items():
-        _write(writer, out_conns[topic], bag_time, _to_image(ts, msg), IMAGE, ts, summary)
-    _write(writer, out_conns[TOPIC_DIAGNOSTICS], bag_time,
-           _diagnostic_array(ts, diagnostic(result, seg.stats()), header, seg.providers[0]), DIAGNOSTIC_ARRAY, ts,
-           summary)
-    if on_frame is not None:
-        on_frame(result, frames, False)
+def _connections(reader, topics: Mapping[str, str], mods: tuple[str, ...], in_bag: Path) -> dict[str, list]:
+    """The connections of each sensor's topic, every one of a type the replay reads.
+
+    Raises:
+        InputError: a topic asked for is absent (the bag's topics named), or of another type.
+    """
+    have = sorted({c.topic for c in reader.connections})
+    conns = {s: [c for c in reader.connections if c.topic == topics[s]] for s in mods}
+    for s in mods:
+        if not conns[s]:
+            hint = "; to run without thermal, give --modalities rgb,depth" if s == "thermal" else ""
+            raise InputError(one_line(f"bag {in_bag} has no topic {topics[s]} ({s}); its topics are"
+                                      f" {', '.join(have) or '(none)'}{hint}", 2000))
+        for c in conns[s]:
+            if c.msgtype not in SENSOR_TYPES[s]:
+                also = " (compressedDepth is not decoded: record the raw topic)" if c.msgtype == COMPRESSED_IMAGE else ""
+                raise InputError(f"bag {in_bag}: topic {c.topic} ({s}) is {c.msgtype}; a {s} topic is"
+                                 f" {' or '.join(SENSOR_TYPES[s])}{also}")
+    return conns
 
 
-def _write(writer, conn, bag_time: int, msg, msgtype: str, ts, summary: BagSummary) -> None:
-    writer.write(conn, bag_time, ts.serialize_cdr(msg, msgtype))
-    summary.written[conn.topic] += 1
+def _short(wanted, per_conn: Mapping[int, int]) -> str | None:
+    """Where the storage yielded fewer messages than its index lists (a damaged chunk the
+    reader skipped without a word), the first such topic."""
+    for c in wanted:
+        if c.msgcount and per_conn[c.id] < c.msgcount:
+            return f"its index lists {c.msgcount} messages on {c.topic}, {per_conn[c.id]} could be read"
+    return None
+
+
+class _Output:
+    """The output bag's connections and what one set writes into them."""
+
+    def __init__(self, ts, seg, names: Mapping[str, str], summary: BagSummary, thermal_scale, void_cost,
+                 untrained_sha256: str | None) -> None:
+        self.ts, self.seg, self.names, self.summary = ts, seg, names, summary
+        self.thermal_scale, self.void_cost, self.untrained = thermal_scale, void_cost, untrained_sha256
+
+    def open(self, writer) -> None:
+        self.writer = writer
+        types = {**{t: IMAGE for t in OUTPUT_TOPICS}, TOPIC_CAMERA_INFO: CAMERA_INFO, TOPIC_DIAGNOSTICS: DIAGNOSTIC_ARRAY}
+        self.conns = {t: writer.add_connection(self.names[t], types[t], typestore=self.ts) for t in types}
+        self.types = types
+        self.summary.written = {self.names[t]: 0 for t in types}
+
+    def write(self, topic: str, bag_time: int, msg) -> None:
+        self.writer.write(self.conns[topic], bag_time, self.ts.serialize_cdr(msg, self.types[topic]))
+        self.summary.written[self.names[topic]] += 1
+
+    def diagnostic(self, result, header, bag_time: int, error: str | None = None) -> None:
+        d = diagnostic(result, self.seg.stats(), error, untrained_sha256=self.untrained)
+        self.write(TOPIC_DIAGNOSTICS, bag_time, _diagnostic_array(self.ts, d, header, self.seg.providers[0]))
+
+    def segment(self, msgs, on_frame) -> None:
+        colour, bag_time, colour_type = msgs["rgb"]
+        header = colour.header
+        stamp = stamp_seconds(header)
+        summary = self.summary
+        try:
+            rgb = compressed_colour_frame(colour) if colour_type == COMPRESSED_IMAGE else colour_frame(colour)
+            frames = (rgb, depth_frame(msgs["depth"][0]),
+                      thermal_frame(msgs["thermal"][0], self.thermal_scale) if "thermal" in msgs else None)
+            result = self.seg.segment(*frames)
+        except OmniUnetError as exc:  # a bad frame: reported, the replay goes on
+            summary.failed.append((stamp, str(exc)))
+            self.diagnostic(None, header, bag_time, error=str(exc))
+            return
+        summary.segmented += 1
+        summary.flagged += bool(result.flags)
+        summary.latency_ms.append(result.timings["total"])
+        for topic, msg in output_images(result, header, _blank_image, self.void_cost).items():
+            self.write(topic, bag_time, _to_image(self.ts, msg))
+        info = camera_info(_blank_camera_info(), self.seg.calibration, result.labels.shape, header)
+        self.write(TOPIC_CAMERA_INFO, bag_time, _to_camera_info(self.ts, info))
+        self.diagnostic(result, header, bag_time)
+        if on_frame is not None:
+            on_frame(result, frames, False)
 
 
 def _blank_image() -> SimpleNamespace:
     return SimpleNamespace(header=SimpleNamespace(stamp=SimpleNamespace(sec=0, nanosec=0), frame_id=""),
                            height=0, width=0, encoding="", is_bigendian=0, step=0, data=b"")
+
+
+def _blank_camera_info() -> SimpleNamespace:
+    return SimpleNamespace(header=SimpleNamespace(stamp=SimpleNamespace(sec=0, nanosec=0), frame_id=""))
+
+
+def _to_camera_info(ts, m):
+    Info, Roi = ts.types[CAMERA_INFO], ts.types["sensor_msgs/msg/RegionOfInterest"]
+    return Info(header=_header(ts, m.header), height=m.height, width=m.width, distortion_model=m.distortion_model,
+                d=np.asarray(m.d, np.float64), k=np.asarray(m.k, np.float64), r=np.asarray(m.r, np.float64),
+                p=np.asarray(m.p, np.float64), binning_x=m.binning_x, binning_y=m.binning_y,
+                roi=Roi(x_offset=0, y_offset=0, height=0, width=0, do_rectify=False))
 
 
 def _header(ts, h):

@@ -32,12 +32,17 @@ ENCODINGS: dict[str, tuple[str, int]] = {
 OPTRIS_16BIT = (0.1, -100.0)
 
 # Topic names of the node's outputs, as Isaac ROS segmentation names them where it has one.
+# Relative names: they resolve under the node's namespace (:func:`resolve_topic`).
 TOPIC_RAW = "raw_segmentation_mask"
 TOPIC_COLOURED = "colored_segmentation_mask"
 TOPIC_COST = "cost_map"
 TOPIC_CONFIDENCE = "confidence"
 #: Every image topic the node publishes, in this order.
 OUTPUT_TOPICS = (TOPIC_RAW, TOPIC_COLOURED, TOPIC_COST, TOPIC_CONFIDENCE)
+#: The geometry of those images (sensor_msgs/CameraInfo): the colour camera's intrinsics
+#: with the registration crop applied (:func:`camera_info`); the images' sibling, as
+#: image_transport pairs an image with ``camera_info`` in its namespace.
+TOPIC_CAMERA_INFO = "camera_info"
 #: The node's input topics (relative names, remapped to the drivers' in the launch file).
 INPUT_TOPICS = {"rgb": "image", "depth": "depth", "thermal": "thermal"}
 #: The drivers' topics: realsense2_camera (4.x, align_depth on) and optris_drivers2. The
@@ -47,7 +52,8 @@ DRIVER_TOPICS = {
     "depth": "/camera/camera/aligned_depth_to_color/image_raw",
     "thermal": "/thermal_image",
 }
-#: Topic of the node's diagnostic_msgs/DiagnosticArray, and the name of its status.
+#: Topic of the node's diagnostic_msgs/DiagnosticArray (absolute: the diagnostic
+#: aggregator listens there, whatever the node's namespace), and the name of its status.
 TOPIC_DIAGNOSTICS = "/diagnostics"
 DIAGNOSTIC_NAME = "omniunet: segmentation"
 #: The synchroniser's window (s) and how long without thermal before colour + depth run alone.
@@ -140,6 +146,73 @@ def copy_header(src, dst) -> None:
     dst.stamp.nanosec = src.stamp.nanosec
 
 
+def resolve_topic(name: str, namespace: str = "/") -> str:
+    """The fully qualified name of topic ``name`` for a node in ``namespace``, as ROS 2
+    resolves it (and ``ros2 bag record`` stores it): an absolute name stays, a relative one
+    goes under the namespace (``raw_segmentation_mask`` in ``/rover`` -> ``/rover/raw_segmentation_mask``).
+
+    Raises:
+        InputError: a namespace or name that is not a ROS name (letters, digits, ``_``, ``/``).
+    """
+    ns = "/" + namespace.strip("/") if namespace.strip("/") else ""
+    for what, text in (("namespace", ns), ("topic", name)):
+        parts = text.strip("/").split("/") if text.strip("/") else []
+        if any(not p or not (p[0].isalpha() or p[0] == "_") or not all(c.isalnum() or c == "_" for c in p)
+               for p in parts) or (what == "topic" and not parts):
+            raise InputError(f"{what} {text!r} is not a ROS name (tokens of letters, digits and _ between /)")
+    return name if name.startswith("/") else f"{ns}/{name}"
+
+
+def camera_info(msg, calibration, size: tuple[int, int], header=None):
+    """Fill a sensor_msgs/CameraInfo (or any object with its fields) for the node's output
+    images: ``size`` (H, W) pixels cut from the colour image at the calibration's crop
+    columns. The aligned depth grid is the colour camera's, so its intrinsics are the colour
+    camera's; the crop moves the principal point left by the first crop column
+    (``cx - crop[0]``) and nothing else, so a consumer projects an output pixel with K as it
+    stands. The frame id stays the colour camera's (the crop is no new optical frame). No
+    distortion: the rig's calibration holds none (plumb_bob, zeros). ``roi`` is left
+    empty (REP 104: the image is the whole of what this K describes).
+
+    Raises:
+        InputError: ``size`` is not the calibration's cropped size.
+    """
+    if tuple(size) != tuple(calibration.output_size):
+        raise InputError(f"camera_info for {size[0]}x{size[1]} images, but the calibration crops to"
+                         f" {calibration.output_size[0]}x{calibration.output_size[1]}")
+    d, x0 = calibration.depth, calibration.crop[0]
+    fx, fy, cx, cy = float(d.fx), float(d.fy), float(d.cx) - x0, float(d.cy)
+    if header is not None:
+        copy_header(header, msg.header)
+    msg.height, msg.width = int(size[0]), int(size[1])
+    msg.distortion_model = "plumb_bob"
+    msg.d = [0.0] * 5
+    msg.k = [fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0]
+    msg.r = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+    msg.p = [fx, 0.0, cx, 0.0, 0.0, fy, cy, 0.0, 0.0, 0.0, 1.0, 0.0]
+    msg.binning_x = msg.binning_y = 0
+    return msg
+
+
+def compressed_colour_frame(msg) -> NDArray[np.uint8]:
+    """An RGB frame (H, W, 3) uint8 from a sensor_msgs/CompressedImage (``format`` "jpeg"
+    or "png", as image_transport's compressed plugin writes it: "rgb8; jpeg compressed
+    bgr8"). The image's size is read from its header and bounded before it is decoded.
+
+    Raises:
+        InputError: another format (compressedDepth, ...), or data that does not decode.
+    """
+    from ..frames import decode_image
+
+    fmt = str(msg.format).lower()
+    if "compresseddepth" in fmt or not any(k in fmt for k in ("jpeg", "jpg", "png")):
+        raise InputError(f"compressed colour image of format {msg.format!r}: only jpeg and png are decoded")
+    arr = decode_image(bytes(memoryview(msg.data).cast("B")) if not isinstance(msg.data, (list, tuple))
+                       else bytes(msg.data), "compressed colour image")
+    if arr.ndim != 3 or arr.shape[2] not in (3, 4) or arr.dtype != np.uint8:
+        raise InputError(f"compressed colour image decodes to {arr.shape} {arr.dtype}; expected 8-bit colour")
+    return np.ascontiguousarray(arr[..., 2::-1])  # OpenCV decodes to BGR(A)
+
+
 def stamp_seconds(header) -> float:
     return float(header.stamp.sec) + 1e-9 * float(header.stamp.nanosec)
 
@@ -169,10 +242,29 @@ class Diagnostic:
     values: tuple[tuple[str, str], ...]
 
 
-def diagnostic(result: Segmentation | None, stats: Mapping[str, Mapping[str, float]], error: str | None = None) -> Diagnostic:
+#: The start of a diagnostic's message when the model is untrained (as the images' banner).
+UNTRAINED_MESSAGE = "UNTRAINED model (random weights): the map is meaningless"
+
+
+def diagnostic(result: Segmentation | None, stats: Mapping[str, Mapping[str, float]], error: str | None = None,
+               *, untrained_sha256: str | None = None) -> Diagnostic:
     """Per-stage latency of the last frame and the rolling p50/p99, the modalities used,
     the flags; WARN for a degraded or late frame, ERROR when the frame failed or the model's
-    output was invalid (the map is then unusable)."""
+    output was invalid (the map is then unusable).
+
+    ``untrained_sha256``: the model is untrained, and this is its file's sha256; every
+    status is then at least WARN, its message starts with :data:`UNTRAINED_MESSAGE` and
+    names the hash, and the values carry ``model_untrained`` and ``model_sha256``.
+    """
+    d = _diagnostic(result, stats, error)
+    if untrained_sha256 is None:
+        return d
+    message = f"{UNTRAINED_MESSAGE} (model sha256 {untrained_sha256[:12]})" + ("" if d.message == "ok" else f"; {d.message}")
+    return Diagnostic(max(d.level, 1), message,
+                      (*d.values, ("model_untrained", "true"), ("model_sha256", untrained_sha256)))
+
+
+def _diagnostic(result: Segmentation | None, stats: Mapping[str, Mapping[str, float]], error: str | None) -> Diagnostic:
     values: list[tuple[str, str]] = []
     for stage, s in stats.items():
         if stage == "frames":

@@ -56,7 +56,7 @@ def test_bag_through_the_cli(small_onnx, cal_file, tmp_path, capsys):
                    "-o", str(tmp_path / "out"), "--no-progress"])
     out = capsys.readouterr().out
     assert rc == 0 and "synchronised 3, segmented 3, flagged 0, failed 0, dropped 0" in out
-    assert len(read_bag(tmp_path / "out")["raw_segmentation_mask"]) == 3
+    assert len(read_bag(tmp_path / "out")["/raw_segmentation_mask"]) == 3
 
 
 @pytest.mark.parametrize("args,message", [

@@ -23,6 +23,10 @@ Image = TS.types["sensor_msgs/msg/Image"]
 Header = TS.types["std_msgs/msg/Header"]
 Time = TS.types["builtin_interfaces/msg/Time"]
 T0 = 1_700_000_000
+#: The output topics as the bag stores them (the node in the root namespace).
+RAW, COLOURED, CONFIDENCE, COST, INFO = (rm.resolve_topic(t) for t in (
+    rm.TOPIC_RAW, rm.TOPIC_COLOURED, rm.TOPIC_CONFIDENCE, rm.TOPIC_COST, rm.TOPIC_CAMERA_INFO))
+DIAG = rm.TOPIC_DIAGNOSTICS
 
 
 def image(arr: np.ndarray, encoding: str, stamp: float, frame_id: str) -> object:
@@ -81,21 +85,21 @@ def test_bag_replay_equals_the_segmenter(tmp_path, seg, storage):
     assert (summary.synchronised, summary.segmented, len(summary.failed), len(summary.dropped)) == (4, 4, 0, 0)
     assert any(p.suffix == (".mcap" if storage == "mcap" else ".db3") for p in (tmp_path / "out").iterdir())
     got = read_bag(tmp_path / "out")
-    assert {t: len(v) for t, v in got.items()} == {t: 4 for t in (*rm.OUTPUT_TOPICS, rm.TOPIC_DIAGNOSTICS)}
+    assert {t: len(v) for t, v in got.items()} == {t: 4 for t in (RAW, COLOURED, CONFIDENCE, COST, INFO, DIAG)}
     for i, f in enumerate(frames):
         ref = seg.segment(f.rgb, np.round(f.depth * 1000).astype(np.uint16), f.thermal)
-        bag_time, raw = got[rm.TOPIC_RAW][i]
+        bag_time, raw = got[RAW][i]
         assert bag_time == int(stamps[i] * 1e9)  # recorded at the colour message's bag time
         assert raw.encoding == "mono8" and raw.header.frame_id == "camera_color_optical_frame"
         assert abs(rm.stamp_seconds(raw.header) - stamps[i]) < 1e-6
         assert np.array_equal(rm.image_to_array(raw), ref.labels)
-        conf = got[rm.TOPIC_CONFIDENCE][i][1]
+        conf = got[CONFIDENCE][i][1]
         assert conf.encoding == "32FC1" and np.array_equal(rm.image_to_array(conf), ref.confidence)
-        col = got[rm.TOPIC_COLOURED][i][1]
+        col = got[COLOURED][i][1]
         assert col.encoding == "rgb8" and np.array_equal(rm.image_to_array(col), ref.colorize())
-        cost = got[rm.TOPIC_COST][i][1]
+        cost = got[COST][i][1]
         assert np.array_equal(rm.image_to_array(cost), ref.cost_map())
-        diag = got[rm.TOPIC_DIAGNOSTICS][i][1]
+        diag = got[DIAG][i][1]
         assert diag.status[0].name == rm.DIAGNOSTIC_NAME and diag.status[0].level == 0
 
 
@@ -110,8 +114,8 @@ def test_thermal_dropout_and_a_bad_frame(tmp_path, seg):
     assert all("waiting for thermal" in r for _, r in summary.dropped)
     assert summary.segmented == 2 and len(summary.failed) == 1 and "RGB frame must be" in summary.failed[0][1]
     got = read_bag(tmp_path / "out")
-    assert len(got[rm.TOPIC_RAW]) == 2 and len(got[rm.TOPIC_DIAGNOSTICS]) == 3
-    assert sorted(d.status[0].level for _, d in got[rm.TOPIC_DIAGNOSTICS]) == [0, 0, 2]
+    assert len(got[RAW]) == 2 and len(got[DIAG]) == 3
+    assert sorted(d.status[0].level for _, d in got[DIAG]) == [0, 0, 2]
 
 
 def test_no_thermal_topic_runs_on_colour_and_depth(tmp_path, seg):
@@ -121,7 +125,7 @@ def test_no_thermal_topic_runs_on_colour_and_depth(tmp_path, seg):
     assert summary.segmented == 2
     got = read_bag(tmp_path / "out")
     ref = seg.segment(frames[1].rgb, np.round(frames[1].depth * 1000).astype(np.uint16), None)
-    assert np.array_equal(rm.image_to_array(got[rm.TOPIC_RAW][1][1]), ref.labels)
+    assert np.array_equal(rm.image_to_array(got[RAW][1][1]), ref.labels)
 
 
 def test_refusals(tmp_path, seg):
