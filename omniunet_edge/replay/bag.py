@@ -224,7 +224,9 @@ def replay_bag(
         summary.read = {s: len(v) for s, v in stamps.items()}
         for s in mods:
             if not stamps[s]:
-                raise InputError(f"bag {in_bag}: no {s} message on {topics[s]} could be decoded"
+                raise InputError(one_line(f"bag {in_bag} is damaged ({error}) before its first {s} message; nothing"
+                                          " was written") if error else
+                                 f"bag {in_bag}: no {s} message on {topics[s]} could be decoded"
                                  f" ({sum(1 for d in summary.damaged if d[0] == topics[s])} damaged)")
         if summary.damaged:
             t0, n0, r0 = summary.damaged[0]
