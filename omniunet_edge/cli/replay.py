@@ -72,8 +72,9 @@ def wanted(args: argparse.Namespace) -> bool:
 
 
 def check_outputs(args: argparse.Namespace) -> None:
-    """The replay's outputs, before anything is read: -o and --video new or writable, their
-    parents made where missing, and neither inside the input traverse."""
+    """Before the model loads: the replay's outputs (-o and --video new or writable, their
+    parents made where missing, neither inside the input traverse), checked before anything
+    is read; then a bag's files, index and topics (a mistyped topic fails here, at once)."""
     from ..files import within
     from ..replay.folder import check_output_dir
     from ..replay.video import check_video_path
@@ -103,6 +104,14 @@ def check_outputs(args: argparse.Namespace) -> None:
         if within(args.video, args.output):
             raise InputError(f"--video {args.video} is inside the output {args.output}: choose a path beside it")
         check_video_path(args.video)
+    if args.bag is not None:
+        from ..replay.bag import check_bag
+
+        check_bag(args.bag, _topics(args), args.modalities)
+
+
+def _topics(args: argparse.Namespace) -> dict[str, str]:
+    return {"rgb": args.rgb_topic, "depth": args.depth_topic, "thermal": args.thermal_topic}
 
 
 def _say(lines: list[str], what: str) -> None:
@@ -137,8 +146,7 @@ def run(args: argparse.Namespace, seg, progress) -> int:
         else:
             from ..replay.bag import replay_bag
 
-            topics = {"rgb": args.rgb_topic, "depth": args.depth_topic, "thermal": args.thermal_topic}
-            s = replay_bag(seg, args.bag, args.output, topics=topics, modalities=args.modalities,
+            s = replay_bag(seg, args.bag, args.output, topics=_topics(args), modalities=args.modalities,
                            storage=args.storage, namespace=args.namespace, slop_s=args.slop,
                            thermal_timeout_s=args.thermal_timeout, salvage=args.salvage,
                            max_damaged=args.max_damaged, on_frame=on_frame, progress=progress, warn=warn)

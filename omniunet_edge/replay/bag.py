@@ -175,7 +175,7 @@ def replay_bag(
             ``salvage``), lacks a topic asked for, has one of a type it cannot read, or the
             output bag exists already, lies in the input or cannot be written.
     """
-    Reader, Writer, StoragePlugin, ts = _rosbags()
+    _, Writer, StoragePlugin, ts = _rosbags()
     in_bag, out_bag = Path(in_bag), Path(out_bag)
     topics = {**DRIVER_TOPICS, **(topics or {})}
     mods = tuple(m for m in SENSORS if m in set(modalities))
@@ -186,14 +186,9 @@ def replay_bag(
         raise InputError("a bag holds raw frames: the Segmenter needs a calibration")
     out_names = {t: resolve_topic(t, namespace) for t in (*OUTPUT_TOPICS, TOPIC_CAMERA_INFO, TOPIC_DIAGNOSTICS)}
     check_output_bag(out_bag, in_bag)
-    source, in_storage = check_bag_path(in_bag)
+    reader, in_storage = _open(in_bag)
     say = warn or (lambda line: None)
     summary = BagSummary()
-    try:
-        reader = Reader(source)
-        reader.open()
-    except Exception as exc:  # rosbags raises its own reader errors
-        raise InputError(one_line(f"cannot read bag {in_bag}: {type(exc).__name__}: {exc}")) from None
     try:
         conns = _connections(reader, topics, mods, in_bag)
         by_conn = {c.id: s for s, cs in conns.items() for c in cs}
@@ -288,6 +283,33 @@ def replay_bag(
     finally:
         reader.close()
     return summary
+
+
+def _open(in_bag: Path):
+    """An open rosbags Reader of ``in_bag`` (checked first) and its storage plugin."""
+    Reader = _rosbags()[0]
+    source, storage = check_bag_path(in_bag)
+    try:
+        reader = Reader(source)
+        reader.open()
+    except Exception as exc:  # rosbags raises its own reader errors
+        raise InputError(one_line(f"cannot read bag {in_bag}: {type(exc).__name__}: {exc}")) from None
+    return reader, storage
+
+
+def check_bag(in_bag: str | Path, topics: Mapping[str, str] | None = None, modalities: Iterable[str] = SENSORS) -> None:
+    """What :func:`replay_bag` checks of its input before it reads a message (the files, the
+    index, the topics and their types), for a tool to call before it loads a model.
+
+    Raises:
+        InputError: as :func:`replay_bag` for those.
+    """
+    reader, _ = _open(Path(in_bag))
+    try:
+        _connections(reader, {**DRIVER_TOPICS, **(topics or {})}, tuple(m for m in SENSORS if m in set(modalities)),
+                     Path(in_bag))
+    finally:
+        reader.close()
 
 
 def _connections(reader, topics: Mapping[str, str], mods: tuple[str, ...], in_bag: Path) -> dict[str, list]:

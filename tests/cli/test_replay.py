@@ -61,16 +61,88 @@ def test_bag_through_the_cli(small_onnx, cal_file, tmp_path, capsys):
 
 @pytest.mark.parametrize("args,message", [
     (["--frames", "{tmp}/in"], "--frames/--bag need -o"),
-    (["--frames", "{tmp}/in", "-o", "{tmp}/missing/out"], "parent"),
+    (["--frames", "{tmp}/in", "-o", "{tmp}/in/rgb"], "is inside the input"),
+    (["--frames", "{tmp}/in", "-o", "{tmp}/in"], "is inside the input"),
+    (["--frames", "{tmp}/in", "-o", "{tmp}/file/out"], "file is not a folder"),
+    (["--frames", "{tmp}/in", "-o", "/proc/self/omniunet-out"], "is not writable"),
+    (["--frames", "{tmp}/in", "-o", "{tmp}/dangling"], "is a dangling symbolic link"),
     (["--frames", "{tmp}/in", "-o", "{tmp}/out", "--video", "{tmp}/v.gif"], "unsupported extension"),
+    (["--frames", "{tmp}/in", "-o", "{tmp}/out", "--video", "{tmp}/in/v.mp4"], "is inside the input"),
     (["--frames", "{tmp}/in", "-o", "{tmp}/out", "--overlay"], "are for one frame"),
     (["--bag", "{tmp}/in", "-o", "{tmp}/in"], "exists already"),
+    (["--bag", "{tmp}/in", "-o", "{tmp}/in/out"], "inside the input bag"),
+    (["--bag", "{tmp}/in", "-o", "{tmp}/dangling"], "is a dangling symbolic link"),
+    (["--bag", "{tmp}/in", "-o", "{tmp}/out", "--modalities", "rgb,thermal"], "--bag needs depth"),
+    (["--bag", "{tmp}/in", "-o", "{tmp}/out", "--namespace", "a b"], "is not a ROS name"),
+    (["--rgb", "{tmp}/in/rgb/0.png", "-o", "{tmp}/in/rgb/0.png"], "is the input --rgb"),
 ])
 def test_replay_refusals_before_the_model_loads(tmp_path, capsys, args, message):
-    (tmp_path / "in").mkdir()
+    """Each refused in one line before anything is read or the model loads (the model named
+    does not exist: a later refusal would say so instead)."""
+    (tmp_path / "in" / "rgb").mkdir(parents=True)
+    cv2.imwrite(str(tmp_path / "in" / "rgb" / "0.png"), np.zeros((4, 4, 3), np.uint8))
+    (tmp_path / "file").write_text("x")
+    (tmp_path / "dangling").symlink_to(tmp_path / "nowhere")
+    before = (tmp_path / "in" / "rgb" / "0.png").read_bytes()
     rc = cli.main(["--model", str(tmp_path / "no_model_needed_yet.onnx"), *[a.format(tmp=tmp_path) for a in args]])
     err = capsys.readouterr().err.strip().splitlines()
-    assert rc == 1 and len(err) == 1 and message in err[0]
+    assert rc == 1 and len(err) == 1 and message in err[0], err
+    assert (tmp_path / "in" / "rgb" / "0.png").read_bytes() == before
+    assert sorted(p.name for p in (tmp_path / "in").iterdir()) == ["rgb"]
+
+
+def test_output_into_the_traverse_leaves_the_recorded_frames_untouched(small_onnx, cal_file, tmp_path, capsys):
+    raw_folder(tmp_path / "in")
+    before = {p: p.read_bytes() for p in (tmp_path / "in").rglob("*") if p.is_file()}
+    for out in ("in/rgb", "in", "in/depth/maps"):
+        rc = cli.main(["--model", str(small_onnx), "--calibration", str(cal_file), "--frames", str(tmp_path / "in"),
+                       "-o", str(tmp_path / out), "--no-progress"])
+        assert rc == 1 and "is inside the input" in capsys.readouterr().err
+    assert {p: p.read_bytes() for p in (tmp_path / "in").rglob("*") if p.is_file()} == before
+    assert not (tmp_path / "in" / "depth" / "maps").exists()
+
+
+def test_bag_cli_damage_and_missing_sensors_in_one_line(small_onnx, cal_file, tmp_path, capsys):
+    pytest.importorskip("rosbags")
+    from ..replay.test_bag_damage import make_bag, storage_file
+    from ..replay.test_bag import scenes
+
+    bag = make_bag(tmp_path / "in", "sqlite3", scenes(3))
+    base = ["--model", str(small_onnx), "--calibration", str(cal_file), "--no-progress"]
+    # a mistyped thermal topic: an error naming the topics there are
+    rc = cli.main([*base, "--bag", str(bag), "-o", str(tmp_path / "o1"), "--thermal-topic", "/thermal_imgae"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 1 and len(err) == 1 and "no topic /thermal_imgae" in err[0] and "/thermal_image" in err[0]
+    assert not (tmp_path / "o1").exists()
+    # said explicitly: runs without
+    rc = cli.main([*base, "--bag", str(bag), "-o", str(tmp_path / "o2"), "--thermal-topic", "/thermal_imgae",
+                   "--modalities", "rgb,depth"])
+    assert rc == 0 and "segmented 3" in capsys.readouterr().out
+    # the .mcap/.db3 file itself
+    rc = cli.main([*base, "--bag", str(storage_file(bag)), "-o", str(tmp_path / "o3")])
+    assert rc == 0 and "segmented 3" in capsys.readouterr().out
+    # a truncated storage file: one line naming the bag, no output
+    f = storage_file(bag)
+    f.write_bytes(f.read_bytes()[:5000])
+    rc = cli.main([*base, "--bag", str(bag), "-o", str(tmp_path / "o4")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 1 and len(err) == 1 and str(bag) in err[0] and "Traceback" not in err[0]
+    assert not (tmp_path / "o4").exists()
+
+
+def test_bag_cli_reports_damaged_messages_and_the_bar_reaches_the_end(small_onnx, cal_file, tmp_path, capsys):
+    pytest.importorskip("rosbags")
+    from ..replay.test_bag_damage import make_bag
+    from ..replay.test_bag import scenes
+
+    bag = make_bag(tmp_path / "in", "mcap", scenes(4), raw={("depth", 1): b"\x00\x01\x00\x00garbage"})
+    rc = cli.main(["--model", str(small_onnx), "--calibration", str(cal_file), "--bag", str(bag),
+                   "-o", str(tmp_path / "out")])
+    out, err = capsys.readouterr()
+    assert rc == 0 and "segmented 3" in out and "damaged 1" in out
+    assert "omniunet-segment: warning: 1 damaged messages skipped (the first on" in err
+    assert "omniunet-segment: message on /camera/camera/aligned_depth_to_color/image_raw at bag time" in err
+    assert "3/3" in err  # the progress bar
 
 
 def test_untrained_output_is_stamped(untrained_small, cal_file, tmp_path, capsys):

@@ -99,8 +99,8 @@ def test_refusals(tmp_path, seg):
     with pytest.raises(InputError, match="neither the BASEPROD layout"):
         replay_folder(seg, tmp_path / "empty", tmp_path / "out")
     raw_folder(tmp_path / "in", n=1)
-    summary = replay_folder(seg, tmp_path / "in", tmp_path / "missing" / "deeper" / "out", modalities=("rgb", "depth"))
-    assert summary["segmented"] == 1 and (tmp_path / "missing" / "deeper" / "out" / "summary.json").is_file()
+    summary = replay_folder(seg, tmp_path / "in", tmp_path / "new" / "deeper" / "out", modalities=("rgb", "depth"))
+    assert summary["segmented"] == 1 and (tmp_path / "new" / "deeper" / "out" / "summary.json").is_file()
     (tmp_path / "file").write_text("x")
     with pytest.raises(InputError, match="not a folder"):
         replay_folder(seg, tmp_path / "in", tmp_path / "file")
