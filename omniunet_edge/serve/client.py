@@ -37,13 +37,31 @@ class _TimedOut(ServiceError):
 
 def request(socket_path: str | Path, rgb, depth=None, thermal=None, *, deadline_ms: float | None = None,
             registered: bool = False, timeout: float = 30.0, max_request: int = MAX_REQUEST) -> dict:
-    """Client side: send one frame, return ``labels``, ``confidence`` and the meta fields.
+    """Client side: send one frame to the ``omniunet-serve`` listening at ``socket_path``
+    and return its map.
+
+    ``request(socket_path, rgb, depth=None, thermal=None, *, deadline_ms=None,
+    registered=False, timeout=30.0, max_request=MAX_REQUEST) -> dict``
 
     Args:
+        socket_path: the service's Unix socket (its ``--socket``).
+        rgb: (H, W, 3) uint8, RGB: the colour frame on the depth grid (raw: the rig's size,
+            1280x720 on MaRTA; registered: the model's size).
+        depth: (H, W) float metres, or uint16 scaled by the service's ``depth_scale``
+            (RealSense: 1 mm); None: run without depth (flagged).
+        thermal: float Celsius, on the thermal grid (raw: 640x480 on MaRTA) or, registered,
+            the model's size; None: run without thermal (flagged).
+        deadline_ms: this frame's deadline; the reply's ``late`` says whether it was missed.
+        registered: the frames are already registered and cropped to the model's size.
         timeout: seconds for the whole call: connecting (retries included), sending, and
             the reply; None waits as long as it takes.
         max_request: the service's request limit (its ``--max-request-mb``); a larger frame
             is refused here, unsent.
+
+    Returns:
+        ``{"labels": (H, W) uint8 class ids, "confidence": (H, W) float32, "modalities":
+        [sensor names used], "flags": {flag: count}, "timings": {stage: ms}, "late": bool}``
+        (H, W the model's size).
 
     Raises:
         InputError: the frame was refused, here or by the service (its reason).

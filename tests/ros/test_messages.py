@@ -178,3 +178,60 @@ def test_node_shell_imports_with_ros2():
     from omniunet_ros import node
 
     assert node.OUTPUTS == (rm.TOPIC_RAW, rm.TOPIC_COLOURED, rm.TOPIC_COST, rm.TOPIC_CONFIDENCE)
+
+
+def test_topics_resolve_as_ros_2_resolves_them():
+    assert rm.resolve_topic(rm.TOPIC_RAW) == "/raw_segmentation_mask"
+    assert rm.resolve_topic(rm.TOPIC_RAW, "rover/") == "/rover/raw_segmentation_mask"
+    assert rm.resolve_topic(rm.TOPIC_CAMERA_INFO, "/a/b") == "/a/b/camera_info"
+    assert rm.resolve_topic(rm.TOPIC_DIAGNOSTICS, "/rover") == "/diagnostics"  # absolute stays
+    for bad in ("a b", "1rover", "ro-ver", "a//b"):
+        with pytest.raises(InputError, match="is not a ROS name"):
+            rm.resolve_topic(rm.TOPIC_RAW, bad)
+
+
+def test_camera_info_matches_the_cropped_images():
+    cal = SMALL_CALIBRATION
+    info = rm.camera_info(SimpleNamespace(header=header(0, 0, "")), cal, cal.output_size, header())
+    d, x0 = cal.depth, cal.crop[0]
+    assert (info.height, info.width) == cal.output_size and info.header.frame_id == "camera_color_optical_frame"
+    assert (info.header.stamp.sec, info.header.stamp.nanosec) == (12, 345)
+    assert info.k == [d.fx, 0.0, d.cx - x0, 0.0, d.fy, d.cy, 0.0, 0.0, 1.0]
+    assert info.p == [d.fx, 0.0, d.cx - x0, 0.0, 0.0, d.fy, d.cy, 0.0, 0.0, 0.0, 1.0, 0.0]
+    # a point projected with the full image's K lands crop[0] columns further right than in the map
+    X, Y, Z = 0.3, -0.1, 2.0
+    u_full = d.fx * X / Z + d.cx
+    u_map = info.k[0] * X / Z + info.k[2]
+    assert u_full - u_map == pytest.approx(x0)
+    with pytest.raises(InputError, match="the calibration crops to"):
+        rm.camera_info(SimpleNamespace(header=header()), cal, (10, 10))
+
+
+def test_compressed_colour_is_decoded_and_other_formats_refused():
+    import cv2
+
+    rgb = synthetic_scene(SMALL_CALIBRATION).rgb
+    png = cv2.imencode(".png", rgb[..., ::-1])[1]
+    msg = SimpleNamespace(header=header(), format="rgb8; png compressed bgr8", data=png.tobytes())
+    assert np.array_equal(rm.compressed_colour_frame(msg), rgb)
+    jpg = cv2.imencode(".jpg", rgb[..., ::-1])[1]
+    msg = SimpleNamespace(header=header(), format="jpeg", data=array.array("B", jpg.tobytes()))
+    assert np.array_equal(rm.compressed_colour_frame(msg), cv2.imdecode(jpg, cv2.IMREAD_COLOR)[..., ::-1])
+    with pytest.raises(InputError, match="format '16UC1; compressedDepth'"):
+        rm.compressed_colour_frame(SimpleNamespace(header=header(), format="16UC1; compressedDepth", data=png))
+    with pytest.raises(InputError, match="cannot decode compressed colour image"):
+        rm.compressed_colour_frame(SimpleNamespace(header=header(), format="jpeg", data=b"\xff\xd8\xff\x00junk"))
+    mono = cv2.imencode(".png", rgb[..., 0])[1]
+    with pytest.raises(InputError, match="expected 8-bit colour"):
+        rm.compressed_colour_frame(SimpleNamespace(header=header(), format="png", data=mono.tobytes()))
+
+
+def test_untrained_diagnostics_warn_with_the_hash():
+    stats = {"total": {"p50": 1.0, "p99": 2.0}}
+    ok = SimpleNamespace(timings={"total": 1.0}, modalities=("rgb",), flags={}, usable=True, late=False)
+    d = rm.diagnostic(ok, stats, untrained_sha256="ab" * 32)
+    assert d.level == 1 and d.message == f"{rm.UNTRAINED_MESSAGE} (model sha256 {'ab' * 6})"
+    assert ("model_sha256", "ab" * 32) in d.values and ("model_untrained", "true") in d.values
+    err = rm.diagnostic(None, stats, error="bad frame", untrained_sha256="ab" * 32)
+    assert err.level == 2 and err.message.endswith("; bad frame")
+    assert rm.diagnostic(ok, stats).level == 0

@@ -10,7 +10,8 @@ Subscribes (remap as needed):
     thermal (sensor_msgs/Image)  32FC1 Celsius or 16-bit raw (thermal_scale/offset)
 Publishes:
     raw_segmentation_mask (mono8), colored_segmentation_mask (rgb8), cost_map (32FC1),
-    confidence (32FC1), all with the colour frame's header; /diagnostics.
+    confidence (32FC1), camera_info (their geometry: the colour camera cropped), all with
+    the colour frame's header; /diagnostics (every status WARN with an untrained model).
 """
 
 from __future__ import annotations
@@ -22,9 +23,10 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.node import Node
 from rclpy.qos import qos_profile_sensor_data
-from sensor_msgs.msg import Image
+from sensor_msgs.msg import CameraInfo, Image
 
 from omniunet_edge.calibration import Calibration
+from omniunet_edge.contract import sha256_file
 from omniunet_edge.errors import OmniUnetError
 from omniunet_edge.registration import REALSENSE_DEPTH_SCALE
 from omniunet_edge.ros.messages import (
@@ -34,7 +36,9 @@ from omniunet_edge.ros.messages import (
     OUTPUT_TOPICS,
     SYNC_SLOP_S,
     THERMAL_TIMEOUT_S,
+    TOPIC_CAMERA_INFO,
     TOPIC_DIAGNOSTICS,
+    camera_info,
     colour_frame,
     depth_frame,
     diagnostic,
@@ -69,6 +73,8 @@ class OmniUnetNode(Node):
         self.thermal_timeout = p["thermal_timeout_s"]
         self.last_triple: float | None = None
         self.pubs = {t: self.create_publisher(Image, t, 2) for t in OUTPUT_TOPICS}
+        self.info = self.create_publisher(CameraInfo, TOPIC_CAMERA_INFO, 2)
+        self.untrained = sha256_file(self.seg.model_path) if self.seg.info.untrained else None
         self.diag = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS, 10)
         colour, depth, thermal = (
             message_filters.Subscriber(self, Image, INPUT_TOPICS[m], qos_profile=qos_profile_sensor_data)
@@ -94,11 +100,14 @@ class OmniUnetNode(Node):
             t = thermal_frame(thermal, self.thermal_scale) if thermal is not None else None
             result = self.seg.segment(colour_frame(colour), depth_frame(depth), t)
         except OmniUnetError as exc:  # a bad frame: report it, keep running
-            self.publish_diagnostic(diagnostic(None, self.seg.stats(), error=str(exc)), colour.header)
+            self.publish_diagnostic(diagnostic(None, self.seg.stats(), error=str(exc), untrained_sha256=self.untrained),
+                                    colour.header)
             return
         for topic, msg in output_images(result, colour.header, Image, self.void_cost).items():
             self.pubs[topic].publish(msg)
-        self.publish_diagnostic(diagnostic(result, self.seg.stats()), colour.header)
+        if self.seg.calibration is not None:
+            self.info.publish(camera_info(CameraInfo(), self.seg.calibration, result.labels.shape, colour.header))
+        self.publish_diagnostic(diagnostic(result, self.seg.stats(), untrained_sha256=self.untrained), colour.header)
         if result.late:
             self.get_logger().warn(f"late frame at {stamp_seconds(colour.header):.3f}: {result.timings['total']:.0f} ms")
 
