@@ -132,6 +132,7 @@ def run(args: argparse.Namespace, seg, progress) -> int:
         print(f"omniunet-segment: warning: {line}", file=sys.stderr)
 
     rc = 0
+    done = False
     try:
         if args.frames is not None:
             from ..replay.folder import replay_folder
@@ -157,9 +158,10 @@ def run(args: argparse.Namespace, seg, progress) -> int:
                 print(f"omniunet-segment: bag {args.bag} is damaged ({s.storage_error}); {args.output} holds the"
                       f" {s.segmented} sets segmented before the damage", file=sys.stderr)
                 rc = 1
+        done = True
     finally:
         if sink is not None:
-            sink.close()
+            sink.close() if done else sink.discard()
     if sink is not None:
         print(f"wrote {args.video} ({sink.frames} frames at {args.fps:g} fps)")
     if seg.info.untrained:

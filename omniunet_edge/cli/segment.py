@@ -99,6 +99,9 @@ def check_outputs(args: argparse.Namespace) -> None:
         replay.check_outputs(args)
         return
     args.output = args.output or DEFAULT_OUTPUT
+    for flag, path, exts in (("-o", args.output, IMAGE_OUTPUTS if args.overlay else MAP_OUTPUTS),
+                             ("--figure", args.figure, IMAGE_OUTPUTS)):
+        _make_parent(path, flag, exts)
     check_output(args.output, IMAGE_OUTPUTS if args.overlay else MAP_OUTPUTS,
                  "--overlay -o" if args.overlay else "-o")
     if args.figure is not None:
@@ -107,6 +110,22 @@ def check_outputs(args: argparse.Namespace) -> None:
     check_not_inputs(args)
     if args.mask is not None and not (args.mask.exists() or args.mask.is_symlink()):
         raise InputError(f"mask file {args.mask} does not exist")
+
+
+def _make_parent(path: Path | None, flag: str, extensions) -> None:
+    """The missing folders above an output of a known extension, made once they can be (a
+    parent that is a file, a read-only place: refused in one line)."""
+    from ..files import FileRefused, check_output_place
+
+    if path is None or path.parent.is_dir() or path.suffix.lower() not in extensions:
+        return
+    try:
+        check_output_place(path, "file")
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except FileRefused as exc:
+        raise InputError(f"{flag} {path} {exc.reason}") from None
+    except OSError as exc:
+        raise InputError(f"{flag} {path}: cannot make its folder: {exc.strerror or exc}") from None
 
 
 def check_not_inputs(args: argparse.Namespace) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 from pathlib import Path
 
@@ -10,17 +11,27 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..errors import InputError
+from ..files import FileRefused, check_output_place, entry_problem
 
 #: Containers and the codec each is written with.
 CODECS = {".mp4": "mp4v", ".avi": "MJPG"}
 
 
 def check_video_path(path: Path) -> None:
-    """Refuse an output the writer cannot make, before any work."""
+    """Refuse an output the writer cannot make, before any work: an unknown extension, an
+    existing entry that is no regular file (a FIFO would block the writer, a dangling link),
+    or a folder that cannot be made or written (missing parents are made when it opens)."""
+    path = Path(path)
     if path.suffix.lower() not in CODECS:
         raise InputError(f"video {path}: unsupported extension {path.suffix or '(none)'}; use {', '.join(CODECS)}")
-    if not path.parent.is_dir():
-        raise InputError(f"video {path}: folder {path.parent} does not exist")
+    if os.path.lexists(path):
+        problem = entry_problem(path)
+        if problem is not None:
+            raise InputError(f"video {path} {problem}")
+    try:
+        check_output_place(path, "video")
+    except FileRefused as exc:
+        raise InputError(f"video {path} {exc.reason}") from None
 
 
 def figure_writer(seg, sink: VideoSink) -> Callable[[object, tuple, bool], None]:
@@ -50,6 +61,7 @@ class VideoSink:
 
     def add(self, rgb: NDArray[np.uint8]) -> None:
         if self._writer is None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
             h, w = rgb.shape[:2]
             self._size = (h + h % 2, w + w % 2)
             self._writer = cv2.VideoWriter(str(self.path), cv2.VideoWriter_fourcc(*CODECS[self.path.suffix.lower()]),
@@ -67,6 +79,13 @@ class VideoSink:
         if self._writer is not None:
             self._writer.release()
             self._writer = None
+
+    def discard(self) -> None:
+        """Close and remove the video: the run that wrote it did not complete."""
+        opened = self._writer is not None
+        self.close()
+        if opened:
+            self.path.unlink(missing_ok=True)
 
     def __enter__(self) -> VideoSink:
         return self

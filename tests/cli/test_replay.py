@@ -195,3 +195,27 @@ def test_eval_missing_data_folder_says_it_does_not_exist(small_onnx, tmp_path, c
 
     assert eval_cli.main(["--model", str(small_onnx), "--data", str(tmp_path / "missing"), "--no-progress"]) == 1
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_single_frame_output_makes_its_folder(small_onnx, tmp_path, capsys):
+    out = tmp_path / "new" / "deeper" / "t.png"
+    assert cli.main(["--model", str(small_onnx), "-o", str(out)]) == 0 and out.is_file()
+    (tmp_path / "file").write_text("x")
+    assert cli.main(["--model", str(small_onnx), "-o", str(tmp_path / "file" / "t.png")]) == 1
+    assert "file is not a folder" in capsys.readouterr().err
+    assert cli.main(["--model", str(small_onnx), "-o", str(tmp_path / "nope" / "t.gif")]) == 1
+    assert not (tmp_path / "nope").exists()  # refused for its extension, nothing made
+
+
+def test_a_failed_bag_replay_leaves_no_video(small_onnx, cal_file, tmp_path, capsys):
+    pytest.importorskip("rosbags")
+    from ..replay.test_bag_damage import make_bag, storage_file
+    from ..replay.test_bag import scenes
+
+    bag = make_bag(tmp_path / "in", "sqlite3", scenes(3))
+    f = storage_file(bag)
+    f.write_bytes(f.read_bytes()[:-2000] + b"\xff" * 2000)  # damage found while reading, after the checks
+    rc = cli.main(["--model", str(small_onnx), "--calibration", str(cal_file), "--bag", str(bag),
+                   "-o", str(tmp_path / "out"), "--video", str(tmp_path / "v.mp4"), "--no-progress"])
+    assert rc == 1 and "is damaged" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists() and not (tmp_path / "v.mp4").exists()

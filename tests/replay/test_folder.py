@@ -4,6 +4,7 @@ generated frames."""
 from __future__ import annotations
 
 import json
+import os
 
 import cv2
 import numpy as np
@@ -106,7 +107,13 @@ def test_refusals(tmp_path, seg):
         replay_folder(seg, tmp_path / "in", tmp_path / "file")
     with pytest.raises(InputError, match="unsupported extension"):
         VideoSink(tmp_path / "v.gif", fps=5)
-    with pytest.raises(InputError, match="does not exist"):
-        VideoSink(tmp_path / "missing" / "v.mp4", fps=5)
+    with pytest.raises(InputError, match="cannot be made: .*file is not a folder"):
+        VideoSink(tmp_path / "file" / "v.mp4", fps=5)
+    os.mkfifo(tmp_path / "fifo.mp4")
+    with pytest.raises(InputError, match=r"is not a regular file \(a FIFO\)"):
+        VideoSink(tmp_path / "fifo.mp4", fps=5)
+    with VideoSink(tmp_path / "made" / "v.mp4", fps=5) as sink:
+        sink.add(np.zeros((8, 8, 3), np.uint8))
+    assert (tmp_path / "made" / "v.mp4").is_file()
     with pytest.raises(InputError, match="frame rate"):
         VideoSink(tmp_path / "v.mp4", fps=float("nan"))
