@@ -51,7 +51,7 @@ def write_image(image: np.ndarray, out: Path) -> Path:
         ok = False
     if not ok:
         raise InputError(f"cannot encode {out} as {out.suffix}")
-    return write_atomic(out, data.tobytes())
+    return write_atomic(make_parent(out), data.tobytes())
 
 
 def write_figure(seg, result, frames, registered: bool, mask: Path | None, out: Path, mark=lambda image: image) -> Path:
@@ -99,33 +99,38 @@ def check_outputs(args: argparse.Namespace) -> None:
         replay.check_outputs(args)
         return
     args.output = args.output or DEFAULT_OUTPUT
-    for flag, path, exts in (("-o", args.output, IMAGE_OUTPUTS if args.overlay else MAP_OUTPUTS),
-                             ("--figure", args.figure, IMAGE_OUTPUTS)):
-        _make_parent(path, flag, exts)
-    check_output(args.output, IMAGE_OUTPUTS if args.overlay else MAP_OUTPUTS,
-                 "--overlay -o" if args.overlay else "-o")
+    _check_new_output(args.output, IMAGE_OUTPUTS if args.overlay else MAP_OUTPUTS,
+                      "--overlay -o" if args.overlay else "-o")
     if args.figure is not None:
-        check_output(args.figure, IMAGE_OUTPUTS, "--figure")
+        _check_new_output(args.figure, IMAGE_OUTPUTS, "--figure")
     check_distinct({"-o": args.output, "--figure": args.figure})
     check_not_inputs(args)
     if args.mask is not None and not (args.mask.exists() or args.mask.is_symlink()):
         raise InputError(f"mask file {args.mask} does not exist")
 
 
-def _make_parent(path: Path | None, flag: str, extensions) -> None:
-    """The missing folders above an output of a known extension, made once they can be (a
-    parent that is a file, a read-only place: refused in one line)."""
+def _check_new_output(path: Path, extensions, what: str) -> None:
+    """:func:`check_output`, where the output's folder may be missing: it is then made when
+    the output is written (:func:`make_parent`), so here only whether it can be (not below
+    a file, not in a read-only place) is checked, and nothing is made before the run."""
     from ..files import FileRefused, check_output_place
 
-    if path is None or path.parent.is_dir() or path.suffix.lower() not in extensions:
+    if path.parent.is_dir() or path.suffix.lower() not in extensions:
+        check_output(path, extensions, what)
         return
     try:
         check_output_place(path, "file")
-        path.parent.mkdir(parents=True, exist_ok=True)
     except FileRefused as exc:
-        raise InputError(f"{flag} {path} {exc.reason}") from None
+        raise InputError(f"{what} {path} {exc.reason}") from None
+
+
+def make_parent(path: Path) -> Path:
+    """The missing folders above an output, made as it is written."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        raise InputError(f"{flag} {path}: cannot make its folder: {exc.strerror or exc}") from None
+        raise InputError(f"{path}: cannot make its folder: {exc.strerror or exc}") from None
+    return path
 
 
 def check_not_inputs(args: argparse.Namespace) -> None:
@@ -190,7 +195,7 @@ def main(argv: list[str] | None = None) -> int:
         elif args.output.suffix.lower() != ".npz":
             write_image(mark(result.colorize()), args.output)
         else:
-            result.save(args.output)
+            result.save(make_parent(args.output))
         if args.figure:
             write_figure(seg, result, (rgb, depth, thermal), args.registered, args.mask, args.figure, mark)
     except (OmniUnetError, OSError) as exc:  # OSError: a write below the library's own checks

@@ -95,7 +95,9 @@ def test_link_to_dev_zero_is_not_read(tmp_path, suffix):
 
 def test_dangling_link_and_missing(tmp_path):
     (tmp_path / "gone.png").symlink_to(tmp_path / "nowhere.png")
-    refused(read_frame, tmp_path / "gone.png", "rgb", match="does not exist")
+    refused(read_frame, tmp_path / "gone.png", "rgb", match="is a dangling symbolic link")
+    (tmp_path / "loop.png").symlink_to(tmp_path / "loop.png")
+    refused(read_frame, tmp_path / "loop.png", "rgb", match="is a symbolic link loop")
     refused(read_frame, tmp_path / "none.csv", "depth", match="does not exist")
 
 

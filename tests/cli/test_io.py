@@ -46,12 +46,13 @@ def usage_error(capsys, fn, argv, match: str) -> None:
 @pytest.mark.parametrize("out,overlay,match", [
     ("map.txt", False, "unknown extension .txt"),
     ("map", False, "unknown extension (none)"),
-    ("missing/map.png", False, "does not exist"),
+    ("file/map.png", False, "file is not a folder"),
     ("x.npz", True, "--overlay -o"),
     ("map.tiff", True, "unknown extension .tiff"),
 ])
 def test_segment_output_refused_before_the_model(tmp_path, capsys, out, overlay, match):
     # The model does not exist: the output is checked first, so its error is the one given.
+    (tmp_path / "file").write_text("x")
     argv = ["--model", NO_MODEL, "-o", str(tmp_path / out)] + (["--overlay"] if overlay else [])
     assert seg_cli.main(argv) == 1
     line = one_error_line(capsys, "omniunet-segment")
@@ -81,9 +82,10 @@ def test_segment_output_folder_not_writable(tmp_path, capsys):
         locked.chmod(0o700)
 
 
-@pytest.mark.parametrize("figure,match", [("nofolder/fig.png", "--figure"), ("fig.npz", "unknown extension .npz"),
+@pytest.mark.parametrize("figure,match", [("file/fig.png", "--figure"), ("fig.npz", "unknown extension .npz"),
                                           ("fig.txt", "unknown extension .txt")])
 def test_segment_figure_refused_before_the_model(tmp_path, capsys, figure, match):
+    (tmp_path / "file").write_text("x")
     argv = ["--model", NO_MODEL, "-o", str(tmp_path / "m.png"), "--figure", str(tmp_path / figure)]
     assert seg_cli.main(argv) == 1
     assert match in one_error_line(capsys, "omniunet-segment")

@@ -205,6 +205,8 @@ def test_single_frame_output_makes_its_folder(small_onnx, tmp_path, capsys):
     assert "file is not a folder" in capsys.readouterr().err
     assert cli.main(["--model", str(small_onnx), "-o", str(tmp_path / "nope" / "t.gif")]) == 1
     assert not (tmp_path / "nope").exists()  # refused for its extension, nothing made
+    assert cli.main(["--model", str(tmp_path / "no.onnx"), "-o", str(tmp_path / "later" / "t.png")]) == 1
+    assert "no.onnx" in capsys.readouterr().err and not (tmp_path / "later").exists()  # made only when written
 
 
 def test_a_failed_bag_replay_leaves_no_video(small_onnx, cal_file, tmp_path, capsys):

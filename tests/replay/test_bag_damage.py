@@ -18,7 +18,7 @@ from omniunet_edge.ros import messages as rm
 from omniunet_edge.segmenter import Segmenter
 
 from ..conftest import SMALL_CALIBRATION
-from .test_bag import DIAG, INFO, RAW, T0, TS, image, read_bag, scenes
+from .test_bag import DIAG, RAW, T0, TS, image, read_bag, scenes
 
 rosbags = pytest.importorskip("rosbags")
 from rosbags.rosbag2 import StoragePlugin, Writer  # noqa: E402
