@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections import Counter
 from pathlib import Path
 
 from ..errors import InputError
@@ -108,10 +109,20 @@ def check_outputs(args: argparse.Namespace) -> None:
         from ..replay.bag import check_bag
 
         check_bag(args.bag, _topics(args), args.modalities)
+    else:
+        from ..replay.folder import check_folder
+
+        check_folder(args.frames, args.modalities)
 
 
 def _topics(args: argparse.Namespace) -> dict[str, str]:
     return {"rgb": args.rgb_topic, "depth": args.depth_topic, "thermal": args.thermal_topic}
+
+
+def _flag_note(flags: Counter) -> str:
+    """" (thermal_absent 2, depth_constant 1)": which flags the flagged frames carry."""
+    return f" ({', '.join(f'{k} {n}' for k, n in flags.most_common(4))}{', ...' if len(flags) > 4 else ''})" \
+        if flags else ""
 
 
 def _say(lines: list[str], what: str) -> None:
@@ -139,8 +150,9 @@ def run(args: argparse.Namespace, seg, progress) -> int:
 
             s = replay_folder(seg, args.frames, args.output, figures=args.figures, modalities=args.modalities,
                               on_frame=on_frame, progress=progress, stamp=seg.info.untrained, warn=warn)
+            flags = Counter(k for r in s["per_frame"] for k in r.get("flags", {}))
             print(f"replayed {s['frames']} frames of {args.frames} ({s['layout']} layout): segmented {s['segmented']},"
-                  f" flagged {s['flagged']}, skipped {s['skipped']}"
+                  f" flagged {s['flagged']}{_flag_note(flags)}, skipped {s['skipped']}"
                   + (f"; mean {s['mean_total_ms']:.1f} ms" if s["mean_total_ms"] is not None else "")
                   + f"; maps and summary.json in {args.output}")
             _say([f"{r['id']} skipped: {r['error']}" for r in s["per_frame"] if "error" in r], "frame ")

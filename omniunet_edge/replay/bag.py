@@ -87,6 +87,7 @@ class BagSummary:
     synchronised: int = 0
     segmented: int = 0
     flagged: int = 0  # segmented with a degraded-input flag
+    flags: dict[str, int] = field(default_factory=dict)  # flag -> sets that carry it
     failed: list[tuple[float, str]] = field(default_factory=list)  # (stamp, reason)
     dropped: list[tuple[float, str]] = field(default_factory=list)
     damaged: list[tuple[str, int, str]] = field(default_factory=list)  # (topic, bag time ns, reason)
@@ -101,7 +102,7 @@ class BagSummary:
         lat = np.asarray(self.latency_ms, np.float64)
         return {
             "read": self.read, "synchronised": self.synchronised, "segmented": self.segmented,
-            "flagged": self.flagged, "failed": len(self.failed), "dropped": len(self.dropped),
+            "flagged": self.flagged, "flags": self.flags, "failed": len(self.failed), "dropped": len(self.dropped),
             "damaged": len(self.damaged), "complete": self.complete, "storage_error": self.storage_error,
             "without": {s: len(v) for s, v in self.without.items()},
             "mean_latency_ms": float(lat.mean()) if lat.size else None,
@@ -114,9 +115,11 @@ class BagSummary:
     def line(self) -> str:
         d = self.to_dict()
         lat = f"{d['mean_latency_ms']:.1f} ms" if d["mean_latency_ms"] is not None else "-"
+        top = sorted(self.flags.items(), key=lambda kv: -kv[1])
+        note = f" ({', '.join(f'{k} {n}' for k, n in top[:4])}{', ...' if len(top) > 4 else ''})" if top else ""
         gaps = "".join(f", without {s} {len(v)}" for s, v in self.without.items() if v)
         return (f"read {', '.join(f'{k} {v}' for k, v in self.read.items())}; synchronised {self.synchronised},"
-                f" segmented {self.segmented}, flagged {self.flagged}, failed {d['failed']},"
+                f" segmented {self.segmented}, flagged {self.flagged}{note}, failed {d['failed']},"
                 f" dropped {d['dropped']}, damaged {d['damaged']}{gaps}; mean latency {lat}"
                 + ("" if self.complete else f"; INCOMPLETE: {self.storage_error}"))
 

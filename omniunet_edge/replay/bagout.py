@@ -66,6 +66,8 @@ class Output:
             return
         summary.segmented += 1
         summary.flagged += bool(result.flags)
+        for k in result.flags:
+            summary.flags[k] = summary.flags.get(k, 0) + 1
         summary.latency_ms.append(result.timings["total"])
         for topic, msg in output_images(result, header, _blank_image, self.void_cost).items():
             self.write(topic, bag_time, _to_image(self.ts, msg))

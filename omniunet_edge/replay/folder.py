@@ -192,6 +192,39 @@ def check_modalities(modalities: Iterable[str]) -> tuple[str, ...]:
     return tuple(m for m in SENSORS if m in mods)
 
 
+def _plan(root: str | Path, mods: tuple[str, ...]) -> tuple[FrameFolder, list[str], list[str], dict[str, list[str]]]:
+    """(folder, frame ids, entries no frame uses, sensor -> ids without it).
+
+    Raises:
+        InputError: not a frame folder, or a sensor of ``mods`` missing for every frame.
+    """
+    folder = FrameFolder.open(root)
+    ids = folder.ids()
+    notes = folder.scan(mods)
+    absent = set(folder.missing_folders(mods))
+    paired = {m: [i for i in ids if folder.present(i, mods).get(m)] for m in mods if m != "rgb"}
+    lost = [m for m, have in paired.items() if not have]
+    if lost:
+        names = {"depth": ("depth/", "depths/"), "thermal": ("thermal/", "thermals/")}
+        why = [f"{m} ({next(n for n in names[m] if n in absent)} is missing)" if absent & set(names[m])
+               else f"{m} (no file pairs with a frame)" for m in lost]
+        hint = next((n for n in notes if "pairs with no rgb/" in n), None)
+        raise InputError(f"{root}: no frame has {' or '.join(why)}" + (f"; e.g. {hint}" if hint else "")
+                         + f". To run without it, say so: --modalities {','.join(m for m in mods if m not in lost)}")
+    have = {m: set(v) for m, v in paired.items()}
+    return folder, ids, notes, {m: [i for i in ids if i not in have[m]] for m in have}
+
+
+def check_folder(root: str | Path, modalities: Iterable[str] = SENSORS) -> None:
+    """What :func:`replay_folder` checks of its input before the first frame (the layout,
+    the sensors asked for), for a tool to call before it loads a model.
+
+    Raises:
+        InputError: as :func:`replay_folder` for those.
+    """
+    _plan(root, check_modalities(modalities))
+
+
 def replay_folder(seg, root: str | Path, out_dir: str | Path, *, figures: bool = False,
                   modalities: Iterable[str] = SENSORS,
                   on_frame: Callable[[object, tuple, bool], None] | None = None,
@@ -219,20 +252,7 @@ def replay_folder(seg, root: str | Path, out_dir: str | Path, *, figures: bool =
     mods = check_modalities(modalities)
     out = Path(out_dir)
     check_output_dir(out, inputs=[root])
-    folder = FrameFolder.open(root)
-    ids = folder.ids()
-    notes = folder.scan(mods)
-    absent = set(folder.missing_folders(mods))
-    paired = {m: [i for i in ids if folder.present(i, mods).get(m)] for m in mods if m != "rgb"}
-    lost = [m for m, have in paired.items() if not have]
-    if lost:
-        names = {"depth": ("depth/", "depths/"), "thermal": ("thermal/", "thermals/")}
-        why = [f"{m} ({next(n for n in names[m] if n in absent)} is missing)" if absent & set(names[m])
-               else f"{m} (no file pairs with a frame)" for m in lost]
-        hint = next((n for n in notes if "pairs with no rgb/" in n), None)
-        raise InputError(f"{root}: no frame has {' or '.join(why)}" + (f"; e.g. {hint}" if hint else "")
-                         + f". To run without it, say so: --modalities {','.join(m for m in mods if m not in lost)}")
-    missing = {m: [i for i in ids if i not in set(have)] for m, have in paired.items()}
+    folder, ids, notes, missing = _plan(root, mods)
     say = warn or (lambda line: None)
     for n in notes:
         say(n)

@@ -39,6 +39,8 @@ def test_frames_folder_with_video(small_onnx, cal_file, tmp_path, capsys):
     out, err = capsys.readouterr()
     assert rc == 0
     assert "replayed 4 frames" in out and "segmented 3" in out and "skipped 1" in out
+    assert "flagged 1 (thermal_absent 1)" in out
+    assert "omniunet-segment: warning: thermal missing for 1 of 4 frames (f002)" in err
     assert "omniunet-segment: frame f003 skipped:" in err  # one bad frame is reported, not the end of the run
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert summary["segmented"] == 3 and (tmp_path / "out" / "f000_figure.png").is_file()
@@ -62,6 +64,8 @@ def test_bag_through_the_cli(small_onnx, cal_file, tmp_path, capsys):
 @pytest.mark.parametrize("args,message", [
     (["--frames", "{tmp}/in"], "--frames/--bag need -o"),
     (["--frames", "{tmp}/in", "-o", "{tmp}/in/rgb"], "is inside the input"),
+    (["--frames", "{tmp}/in", "-o", "{tmp}/out"], "no frame has depth (depth/ is missing) or thermal (thermal/ is"),
+    (["--frames", "{tmp}/in", "-o", "{tmp}/out", "--modalities", "rgb,thermal"], "--modalities rgb"),
     (["--frames", "{tmp}/in", "-o", "{tmp}/in"], "is inside the input"),
     (["--frames", "{tmp}/in", "-o", "{tmp}/file/out"], "file is not a folder"),
     (["--frames", "{tmp}/in", "-o", "/proc/self/omniunet-out"], "is not writable"),
