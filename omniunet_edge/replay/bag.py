@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import os
 import shutil
+from collections import Counter
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -226,6 +227,10 @@ def replay_bag(
                                        slop_s, thermal_timeout_s if "thermal" in mods else 0.0)
         summary.synchronised = len(matches)
         summary.dropped = [(sorted_stamps["rgb"][d.colour], d.reason) for d in dropped]
+        if dropped:
+            why = Counter(r.split(" (")[0] for _, r in summary.dropped)
+            say(f"{len(dropped)} of {len(sorted_stamps['rgb'])} colour frames dropped, as the node would: "
+                + ", ".join(f"{r} ({n})" for r, n in why.most_common()))
         if "thermal" in mods:
             summary.without["thermal"] = [sorted_stamps["rgb"][m.colour] for m in matches if m.thermal is None]
             gone = summary.without["thermal"]

@@ -86,7 +86,7 @@ class FrameFolder:
         ``rgb/0000.png``), and ids with two files of one sensor (the first in
         ``FRAME_SUFFIXES`` order is used)."""
         if self.registered:
-            return []
+            return self._scan_baseprod(modalities)
         notes = []
         entries = {s: self._listing[s] for s in SENSORS if s == "rgb" or s in set(modalities)}
         rgb = set(entries["rgb"])
@@ -100,6 +100,19 @@ class FrameFolder:
                 if s != "rgb" and i not in rgb:
                     notes.append(f"{folder}/{names[0]} pairs with no rgb/ frame (raw files pair by the same name:"
                                  f" rgb/{i}<ext> with {folder}/{i}<ext>)")
+        return notes
+
+    def _scan_baseprod(self, modalities: Iterable[str]) -> list[str]:
+        ids = set(LabelledSet(self.root).ids())
+        notes = []
+        for m, folder, tag in (("depth", "depths", "d"), ("thermal", "thermals", "t")):
+            if m not in set(modalities) or not (self.root / folder).is_dir():
+                continue
+            for name in sorted(os.listdir(self.root / folder)):
+                stem, suffix = os.path.splitext(name)
+                if suffix.lower() in FRAME_SUFFIXES and not (stem.endswith(tag) and stem[:-1] in ids):
+                    notes.append(f"{folder}/{name} pairs with no imgs/ frame (the BASEPROD layout pairs"
+                                 f" imgs/<id>.png with {folder}/<id>{tag}.csv)")
         return notes
 
     def missing_folders(self, modalities: Iterable[str]) -> list[str]:
@@ -208,7 +221,7 @@ def _plan(root: str | Path, mods: tuple[str, ...]) -> tuple[FrameFolder, list[st
         names = {"depth": ("depth/", "depths/"), "thermal": ("thermal/", "thermals/")}
         why = [f"{m} ({next(n for n in names[m] if n in absent)} is missing)" if absent & set(names[m])
                else f"{m} (no file pairs with a frame)" for m in lost]
-        hint = next((n for n in notes if "pairs with no rgb/" in n), None)
+        hint = next((n for n in notes if "pairs with no" in n), None)
         raise InputError(f"{root}: no frame has {' or '.join(why)}" + (f"; e.g. {hint}" if hint else "")
                          + f". To run without it, say so: --modalities {','.join(m for m in mods if m not in lost)}")
     have = {m: set(v) for m, v in paired.items()}

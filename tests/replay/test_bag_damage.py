@@ -112,6 +112,7 @@ def test_damaged_messages_are_skipped_and_sets_still_pair_by_stamp(tmp_path, seg
     assert summary.read == {"rgb": 5, "depth": 4, "thermal": 6} and summary.complete
     assert "damaged 3" in summary.line() and summary.to_dict()["damaged"] == 3
     assert any(line.startswith("3 damaged messages skipped") for line in lines)
+    assert "2 of 5 colour frames dropped, as the node would: no depth frame within 50 ms (2)" in lines
     got = read_bag(tmp_path / "out")
     segmented = [0, 4, 5]  # 1: no colour; 2, 3: no depth (dropped)
     assert summary.segmented == 3 and len(got[RAW]) == 3
@@ -322,3 +323,11 @@ def untrained_small(tmp_path_factory, small_config):
     out = tmp_path_factory.mktemp("untrained") / "u.onnx"
     return export_onnx(None, out, height=SMALL_SIZE[0], width=SMALL_SIZE[1], untrained=True,
                        untrained_config=small_config, verify=False)
+
+
+def test_max_damaged_refuses_a_bag_of_garbage(tmp_path, seg):
+    make_bag(tmp_path / "in", "sqlite3", scenes(3), raw={("rgb", 0): b"\x00", ("rgb", 1): b"\x00\x01"})
+    with pytest.raises(InputError, match=r"more than 1 messages do not decode \(the first on /camera/camera/color"):
+        replay_bag(seg, tmp_path / "in", tmp_path / "out", max_damaged=1)
+    assert not (tmp_path / "out").exists()
+    assert replay_bag(seg, tmp_path / "in", tmp_path / "out", max_damaged=2).segmented == 1

@@ -144,3 +144,28 @@ def test_summary_lists_what_it_could_not_use(tmp_path, seg):
     on_disk = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert [r["id"] for r in on_disk["per_frame"] if "error" in r] == ["0005"]
     assert not [p for p in (tmp_path / "out").iterdir() if p.name.startswith(".")]
+
+
+def test_baseprod_entries_that_do_not_pair_and_special_images(tmp_path, seg):
+    from omniunet_edge.registration import Registrar
+
+    reg = Registrar(SMALL_CALIBRATION)
+    root = tmp_path / "set"
+    for sub in ("imgs", "depths", "thermals"):
+        (root / sub).mkdir(parents=True)
+    s = synthetic_scene(SMALL_CALIBRATION, seed=1)
+    depth = s.depth.astype(np.float64)
+    cv2.imwrite(str(root / "imgs" / "a.png"), np.ascontiguousarray(reg.crop(s.rgb))[..., ::-1])
+    np.savetxt(root / "depths" / "a.csv", reg.crop(depth), delimiter=",")  # raw naming: pairs with nothing
+    np.savetxt(root / "thermals" / "at.csv", reg.register(s.thermal, depth), delimiter=",")
+    with pytest.raises(InputError, match=r"no frame has depth \(no file pairs with a frame\); e.g. depths/a.csv"
+                                         r" pairs with no imgs/ frame .*--modalities rgb,thermal$"):
+        replay_folder(seg, root, tmp_path / "out")
+    (root / "depths" / "a.csv").rename(root / "depths" / "ad.csv")
+    os.mkfifo(root / "imgs" / "b.png")
+    (root / "imgs" / "c.png").symlink_to(tmp_path / "nowhere.png")
+    summary = replay_folder(seg, root, tmp_path / "out", warn=lambda line: None)
+    errors = {r["id"]: r["error"] for r in summary["per_frame"] if "error" in r}
+    assert summary["segmented"] == 1 and errors == {
+        "b": f"rgb file {root / 'imgs' / 'b.png'} is not a regular file (a FIFO)",
+        "c": f"rgb file {root / 'imgs' / 'c.png'} is a dangling symbolic link"}
