@@ -102,8 +102,9 @@ def check_outputs(args: argparse.Namespace) -> None:
     if args.video is not None:
         if within(args.video, source):
             raise InputError(f"--video {args.video} is inside the input {source}: choose a path outside it")
-        if within(args.video, args.output):
-            raise InputError(f"--video {args.video} is inside the output {args.output}: choose a path beside it")
+        if args.bag is not None and within(args.video, args.output):
+            raise InputError(f"--video {args.video} is inside the output bag {args.output}: a bag folder holds the"
+                             " bag alone; choose a path beside it")
         check_video_path(args.video)
     if args.bag is not None:
         from ..replay.bag import check_bag

@@ -106,6 +106,7 @@ class BagSummary:
             "flagged": self.flagged, "flags": self.flags, "failed": len(self.failed), "dropped": len(self.dropped),
             "damaged": len(self.damaged), "complete": self.complete, "storage_error": self.storage_error,
             "without": {s: len(v) for s, v in self.without.items()},
+            "without_stamps": {s: v[:LIST_CAP] for s, v in self.without.items()},
             "mean_latency_ms": float(lat.mean()) if lat.size else None,
             "written": self.written,
             "failures": [{"stamp": s, "reason": r} for s, r in self.failed],

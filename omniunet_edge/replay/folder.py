@@ -8,9 +8,13 @@ Two layouts, told apart by their folders:
   ``thermal/<id>.<ext>`` (PNG/JPG, CSV or NPY; 16-bit PNG depth is scaled by the
   Segmenter's ``depth_scale``), paired by ``<id>``; registered with the Segmenter's rig.
 
-Frames are taken in sorted id order. A missing depth or thermal file runs the frame without
-that sensor (flagged). A frame that cannot be read or is refused is reported in the summary
-and skipped; it never ends the run.
+Frames are taken in sorted id order. A sensor asked for (``modalities``, default all three)
+that no frame has is an error before anything runs; a depth or thermal file missing for some
+frames runs those without it (flagged, listed, warned once). A frame that cannot be read or
+is refused is reported in the summary and skipped; it never ends the run. An entry that is
+no regular file (a FIFO, a dangling link, a symbolic link loop) is read, and so refused with
+that reason, never taken for a missing file; files that pair with no frame are named. The
+output must lie outside the input, and is written atomically (no partial ``summary.json``).
 """
 
 from __future__ import annotations

@@ -76,6 +76,7 @@ def test_bag_through_the_cli(small_onnx, cal_file, tmp_path, capsys):
     (["--bag", "{tmp}/in", "-o", "{tmp}/in"], "exists already"),
     (["--bag", "{tmp}/in", "-o", "{tmp}/in/out"], "inside the input bag"),
     (["--bag", "{tmp}/in", "-o", "{tmp}/dangling"], "is a dangling symbolic link"),
+    (["--bag", "{tmp}/in", "-o", "{tmp}/out", "--video", "{tmp}/out/v.mp4"], "a bag folder holds the bag alone"),
     (["--bag", "{tmp}/in", "-o", "{tmp}/out", "--modalities", "rgb,thermal"], "--bag needs depth"),
     (["--bag", "{tmp}/in", "-o", "{tmp}/out", "--namespace", "a b"], "is not a ROS name"),
     (["--rgb", "{tmp}/in/rgb/0.png", "-o", "{tmp}/in/rgb/0.png"], "is the input --rgb"),
