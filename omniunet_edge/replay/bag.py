@@ -40,7 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from ..contract import sha256_file
-from ..errors import InputError, OmniUnetError, one_line
+from ..errors import InputError, one_line
 from ..ros.messages import (
     DRIVER_TOPICS,
     OPTRIS_16BIT,
@@ -246,6 +246,7 @@ def replay_bag(
         untrained = sha256_file(seg.model_path) if seg.info.untrained else None
         out = Output(ts, seg, out_names, summary, thermal_scale, void_cost, untrained)
         existed = os.path.lexists(out_bag)  # only a bag this run makes is removed
+        write_errors = (OSError, *_writer_errors())
         try:
             with Writer(out_bag, version=9, storage_plugin=plugin) as writer:
                 out.open(writer)
@@ -271,16 +272,23 @@ def replay_bag(
                             next(bar, None)
                 if again.error is not None:
                     raise InputError(one_line(f"bag {in_bag} could not be read again: {again.error}"))
-        except BaseException as exc:
+        except BaseException as exc:  # an output that cannot be completed is removed
             if not existed:
                 shutil.rmtree(out_bag, ignore_errors=True)
-            if isinstance(exc, Exception) and not isinstance(exc, OmniUnetError):
+            if isinstance(exc, write_errors):  # a full disk, a folder gone: not a bug, one line
                 raise InputError(one_line(f"cannot write bag {out_bag} ({type(exc).__name__}: {exc});"
                                           " the partial bag was removed")) from None
             raise
     finally:
         reader.close()
     return summary
+
+
+def _writer_errors() -> tuple[type[BaseException], ...]:
+    from rosbags.rosbag2 import WriterError
+    from rosbags.serde import SerdeError
+
+    return WriterError, SerdeError
 
 
 def _open(in_bag: Path):

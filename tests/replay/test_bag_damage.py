@@ -331,3 +331,19 @@ def test_max_damaged_refuses_a_bag_of_garbage(tmp_path, seg):
         replay_bag(seg, tmp_path / "in", tmp_path / "out", max_damaged=1)
     assert not (tmp_path / "out").exists()
     assert replay_bag(seg, tmp_path / "in", tmp_path / "out", max_damaged=2).segmented == 1
+
+
+def test_a_run_that_cannot_finish_removes_its_partial_bag(tmp_path, seg):
+    """The video sink failing at the second set (a real InputError of the run's own) ends the
+    run; the output bag, already holding the first set, is removed, not left half-written."""
+    make_bag(tmp_path / "in", "mcap", scenes(3))
+    calls = []
+
+    def on_frame(result, frames, registered):
+        calls.append(1)
+        if len(calls) == 2:
+            raise InputError("cannot open a video writer for v.mp4")
+
+    with pytest.raises(InputError, match="cannot open a video writer"):
+        replay_bag(seg, tmp_path / "in", tmp_path / "out", on_frame=on_frame)
+    assert len(calls) == 2 and not (tmp_path / "out").exists()
