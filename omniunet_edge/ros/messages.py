@@ -108,7 +108,21 @@ def depth_frame(msg) -> NDArray:
     arr = image_to_array(msg)
     if arr.ndim != 2 or arr.dtype.kind not in "uf" or arr.dtype == np.uint8:
         raise InputError(f"depth image must be 16UC1/mono16 or 32FC1/64FC1, got {msg.encoding}")
-    return arr
+    return _quiet_nans(arr)
+
+
+def _quiet_nans(arr: NDArray) -> NDArray:
+    """A float frame with every NaN made a quiet NaN (a garbled message's bytes can hold
+    signalling NaNs, which warn at every later cast); a copy only where there is a NaN. NaN
+    pixels are the Segmenter's missing pixels either way."""
+    if arr.dtype.kind != "f":
+        return arr
+    nan = np.isnan(arr)
+    if not nan.any():
+        return arr
+    out = np.array(arr, copy=True)
+    out[nan] = np.nan
+    return out
 
 
 def thermal_frame(msg, scale_offset: tuple[float, float] = OPTRIS_16BIT) -> NDArray[np.float32]:
@@ -119,7 +133,8 @@ def thermal_frame(msg, scale_offset: tuple[float, float] = OPTRIS_16BIT) -> NDAr
     if arr.dtype == np.uint16:
         scale, offset = scale_offset
         return (arr.astype(np.float32) * np.float32(scale) + np.float32(offset)).astype(np.float32)
-    return arr.astype(np.float32, copy=False)
+    with np.errstate(over="ignore"):  # a 64FC1 value beyond float32: inf, flagged by the Segmenter
+        return _quiet_nans(arr).astype(np.float32, copy=False)
 
 
 def fill_image(msg, array: NDArray, encoding: str, header=None):

@@ -235,3 +235,20 @@ def test_untrained_diagnostics_warn_with_the_hash():
     err = rm.diagnostic(None, stats, error="bad frame", untrained_sha256="ab" * 32)
     assert err.level == 2 and err.message.endswith("; bad frame")
     assert rm.diagnostic(ok, stats).level == 0
+
+
+def test_signalling_nans_of_garbled_bytes_do_not_warn(recwarn):
+    """Garbled float pixels can be signalling NaNs; every later cast would warn. They arrive
+    as quiet NaNs (missing pixels), and a 64FC1 value beyond float32 as inf, silently."""
+    import warnings
+
+    snan = np.array([0x7FA00000, 0x3F800000] * 8, dtype="<u4").view("<f4").reshape(4, 4)
+    m = msg_from(snan, "32FC1")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        t = rm.thermal_frame(m)
+        d = rm.depth_frame(m)
+        t.astype(np.float64)
+        d.astype(np.float64)
+        big = rm.thermal_frame(msg_from(np.full((2, 2), 1e300), "64FC1"))
+    assert np.isnan(t).sum() == 8 and np.isnan(d).sum() == 8 and np.all(np.isinf(big))
