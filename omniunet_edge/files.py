@@ -182,7 +182,7 @@ def check_output_place(path: str | Path, what: str = "folder") -> None:
     """
     path = Path(path)
     if os.path.islink(path) and not path.exists():
-        raise FileRefused(f"is a dangling symbolic link (to {os.readlink(path)}); remove it or name another {what}")
+        raise FileRefused(f"{entry_problem(path)} (to {os.readlink(path)}); remove it or name another {what}")
     ancestor = path if path.is_dir() else path.parent
     while not (ancestor.exists() or ancestor.is_symlink()):
         if ancestor == ancestor.parent:

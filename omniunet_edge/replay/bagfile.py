@@ -138,7 +138,7 @@ def check_output_bag(path: Path, in_bag: Path | None = None) -> None:
     """
     path = Path(path)
     if os.path.islink(path) and not path.exists():
-        raise InputError(f"output bag {path} is a dangling symbolic link (to {os.readlink(path)}); rosbag2 writes"
+        raise InputError(f"output bag {path} {entry_problem(path)} (to {os.readlink(path)}); rosbag2 writes"
                          " a new folder: remove the link or name another")
     if path.exists():
         raise InputError(f"output bag {path} exists already; rosbag2 writes a new folder")

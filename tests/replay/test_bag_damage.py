@@ -285,6 +285,11 @@ def test_output_refusals(tmp_path, seg):
         replay_bag(seg, tmp_path / "in", tmp_path / "dangling")
     with pytest.raises(InputError, match="inside the input bag"):
         replay_bag(seg, tmp_path / "in", tmp_path / "in" / "out")
+    (tmp_path / "loop").symlink_to(tmp_path / "loop")
+    with pytest.raises(InputError, match="output bag .*loop is a symbolic link loop"):
+        replay_bag(seg, tmp_path / "in", tmp_path / "loop")
+    with pytest.raises(InputError, match="bag .*loop is a symbolic link loop"):
+        replay_bag(seg, tmp_path / "loop", tmp_path / "out")
     (tmp_path / "file").write_text("x")
     with pytest.raises(InputError, match="is not a folder"):
         replay_bag(seg, tmp_path / "in", tmp_path / "file" / "out")
