@@ -4,6 +4,7 @@ generated frames."""
 from __future__ import annotations
 
 import json
+import os
 
 import cv2
 import numpy as np
@@ -99,14 +100,20 @@ def test_refusals(tmp_path, seg):
     with pytest.raises(InputError, match="neither the BASEPROD layout"):
         replay_folder(seg, tmp_path / "empty", tmp_path / "out")
     raw_folder(tmp_path / "in", n=1)
-    with pytest.raises(InputError, match="parent"):
-        replay_folder(seg, tmp_path / "in", tmp_path / "missing" / "out")
+    summary = replay_folder(seg, tmp_path / "in", tmp_path / "new" / "deeper" / "out", modalities=("rgb", "depth"))
+    assert summary["segmented"] == 1 and (tmp_path / "new" / "deeper" / "out" / "summary.json").is_file()
     (tmp_path / "file").write_text("x")
     with pytest.raises(InputError, match="not a folder"):
         replay_folder(seg, tmp_path / "in", tmp_path / "file")
     with pytest.raises(InputError, match="unsupported extension"):
         VideoSink(tmp_path / "v.gif", fps=5)
-    with pytest.raises(InputError, match="does not exist"):
-        VideoSink(tmp_path / "missing" / "v.mp4", fps=5)
+    with pytest.raises(InputError, match="cannot be made: .*file is not a folder"):
+        VideoSink(tmp_path / "file" / "v.mp4", fps=5)
+    os.mkfifo(tmp_path / "fifo.mp4")
+    with pytest.raises(InputError, match=r"is not a regular file \(a FIFO\)"):
+        VideoSink(tmp_path / "fifo.mp4", fps=5)
+    with VideoSink(tmp_path / "made" / "v.mp4", fps=5) as sink:
+        sink.add(np.zeros((8, 8, 3), np.uint8))
+    assert (tmp_path / "made" / "v.mp4").is_file()
     with pytest.raises(InputError, match="frame rate"):
         VideoSink(tmp_path / "v.mp4", fps=float("nan"))
