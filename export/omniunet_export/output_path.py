@@ -8,6 +8,7 @@ import stat
 from pathlib import Path
 
 from omniunet_edge.errors import ExportError
+from omniunet_edge.files import FileRefused, check_output_place, within
 
 
 def check_out_path(out_path: str | Path, checkpoint: str | Path | None = None,
@@ -35,18 +36,13 @@ def check_out_path(out_path: str | Path, checkpoint: str | Path | None = None,
     if st is not None and not stat.S_ISREG(st.st_mode):
         kind = "a folder" if stat.S_ISDIR(st.st_mode) else "not a regular file"
         raise ExportError(f"output {out} exists and is {kind}")
-    if checkpoint is not None and os.path.realpath(checkpoint) == str(real):
+    if checkpoint is not None and within(out, checkpoint):
         raise ExportError(f"output {out} is the checkpoint itself: refusing to overwrite the input")
-    if int8_frames is not None:
-        frames = Path(os.path.realpath(int8_frames))
-        if real == frames or frames in real.parents:
-            raise ExportError(f"output {out} is inside the --int8-frames folder {int8_frames}: refusing to write"
-                              " into the input")
-    folder = real.parent
-    while not folder.exists():
-        folder = folder.parent
-    if not folder.is_dir():
-        raise ExportError(f"output {out}: {folder} is not a folder")
-    if not os.access(folder, os.W_OK | os.X_OK):
-        raise ExportError(f"output {out}: folder {folder} is not writable")
+    if int8_frames is not None and within(out, int8_frames):
+        raise ExportError(f"output {out} is inside the --int8-frames folder {int8_frames}: refusing to write"
+                          " into the input")
+    try:
+        check_output_place(real.parent)
+    except FileRefused as exc:
+        raise ExportError(f"output {out}: {exc.reason}") from None
     return out

@@ -20,7 +20,7 @@ import sys
 from pathlib import Path
 
 from ..errors import OmniUnetError
-from .common import add_calibration, add_device, check_output, positive_float, positive_int, setup_logging
+from .common import add_calibration, add_device, check_not_into, check_output, positive_float, positive_int, setup_logging
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -59,6 +59,8 @@ def main(argv: list[str] | None = None) -> int:
 
         if args.json is not None:
             check_output(args.json, (".json",), "--json")
+            check_not_into({"--json": args.json}, {"MODEL": args.model, "--reference": args.reference,
+                                                   "--frames": args.frames, "--calibration": args.calibration})
         report = run_check(CheckOptions(
             model=args.model, device=args.device, backend=args.backend, reference=args.reference, frames=args.frames,
             frames_limit=args.frames_limit, iterations=args.iterations, budget_ms=args.budget_ms,

@@ -94,6 +94,23 @@ def check_distinct(outputs: dict[str, Path | None]) -> None:
         seen[key] = what
 
 
+def check_not_into(outputs: dict[str, Path | None], inputs: dict[str, Path | None]) -> None:
+    """Refuse an output that resolves onto an input file or into an input folder (``-o
+    rgb.png --rgb rgb.png``, ``--confusion set/masks/0_mask.png --data set``), before anything
+    is read. Links are followed as far as they exist.
+
+    Raises:
+        InputError: one line naming both.
+    """
+    from ..files import within
+
+    for flag, out in outputs.items():
+        for name, path in inputs.items():
+            if out is not None and path is not None and within(out, path):
+                raise InputError(f"{flag} {out} is inside the input {name} {path}: the run would overwrite what it"
+                                 " reads; choose a path outside it")
+
+
 def write_atomic(path: Path, data: bytes | str) -> Path:
     """Write ``data`` atomically (:func:`omniunet_edge.files.write_atomic`).
 

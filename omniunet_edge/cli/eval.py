@@ -16,7 +16,7 @@ from pathlib import Path
 
 from ..contract import MODALITIES
 from ..errors import InputError, OmniUnetError, one_line
-from .common import IMAGE_OUTPUTS, add_device, check_distinct, check_output, positive_int, setup_logging
+from .common import IMAGE_OUTPUTS, add_device, check_distinct, check_not_into, check_output, positive_int, setup_logging
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -70,6 +70,8 @@ def main(argv: list[str] | None = None) -> int:
             check_output(args.csv, (".csv",), "--csv")
         check_output(args.confusion, IMAGE_OUTPUTS, "--confusion")
         check_distinct({"--json": args.json, "--csv": args.csv, "--confusion": args.confusion})
+        check_not_into({"--json": args.json, "--csv": args.csv, "--confusion": args.confusion},
+                       {"--data": args.data, "--model": args.model, "--split": args.split})
         ds = LabelledSet(args.data)
         ds.ids(args.split)
         missing = ds.missing_folders(modalities)

@@ -30,6 +30,7 @@ from .common import (
     add_calibration,
     add_device,
     check_distinct,
+    check_not_into,
     check_output,
     default_model,
     positive_float,
@@ -135,14 +136,9 @@ def make_parent(path: Path) -> Path:
 
 def check_not_inputs(args: argparse.Namespace) -> None:
     """Refuse an output that resolves onto an input file (``-o rgb.png --rgb rgb.png``)."""
-    from ..files import within
-
-    inputs = {"--rgb": args.rgb, "--depth": args.depth, "--thermal": args.thermal, "--mask": args.mask,
-              "--model": args.model, "--calibration": args.calibration}
-    for flag, out in (("-o", args.output), ("--figure", args.figure)):
-        for name, path in inputs.items():
-            if out is not None and path is not None and within(out, path):
-                raise InputError(f"{flag} {out} is the input {name} {path}: the run would overwrite what it reads")
+    check_not_into({"-o": args.output, "--figure": args.figure},
+                   {"--rgb": args.rgb, "--depth": args.depth, "--thermal": args.thermal, "--mask": args.mask,
+                    "--model": args.model, "--calibration": args.calibration})
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -328,6 +328,13 @@ def test_other_refusals(small_onnx, tmp_path, capsys):
     assert rc == 1 and "TensorrtExecutionProvider" in err  # not available here: one line, no fallback
 
 
+def test_the_report_is_never_written_into_the_frames(small_onnx, tmp_path, capsys):
+    root = baseprod(tmp_path / "set", 1)
+    rc, out, err = check(capsys, small_onnx, "--device", "cpu", "--frames", root, "--json", root / "imgs" / "r.json")
+    assert rc == 1 and out == "" and "--json" in err and "is inside the input --frames" in err
+    assert sorted(p.name for p in (root / "imgs").iterdir()) == ["0.png"]
+
+
 @pytest.mark.parametrize("argv", [[], ["m.onnx", "--iterations", "0"], ["m.onnx", "--budget-ms", "-1"],
                                   ["m.onnx", "--device", "gpu"], ["m.onnx", "--frames-limit", "x"]])
 def test_argument_errors_exit_2(argv, capsys):

@@ -186,6 +186,19 @@ def test_eval_outputs_refused_before_the_model(tmp_path, labelled, capsys, flag,
     assert list(tmp_path.iterdir()) == []
 
 
+def test_eval_outputs_into_the_set_are_refused_and_the_labels_untouched(tmp_path, labelled, capsys):
+    """A confusion image over a label mask, a JSON inside the set: refused before anything is
+    read, the set unchanged."""
+    masks = sorted((labelled / "masks").iterdir())
+    before = {p: p.read_bytes() for p in masks}
+    for argv in (["--confusion", str(masks[0])],
+                 ["--json", str(labelled / "imgs" / "r.json"), "--confusion", str(tmp_path / "c.png")]):
+        assert eval_cli.main(eval_argv(NO_MODEL, labelled, *argv)) == 1
+        line = one_error_line(capsys, "omniunet-eval")
+        assert "is inside the input --data" in line and "choose a path outside it" in line
+    assert {p: p.read_bytes() for p in masks} == before and list(tmp_path.iterdir()) == []
+
+
 @pytest.mark.parametrize("limit", ["0", "-1", "two", "1.5"])
 def test_eval_limit_must_be_positive(labelled, capsys, limit):
     usage_error(capsys, eval_cli.main, eval_argv(NO_MODEL, labelled, "--limit", limit), "--limit")

@@ -79,7 +79,7 @@ def test_bag_through_the_cli(small_onnx, cal_file, tmp_path, capsys):
     (["--bag", "{tmp}/in", "-o", "{tmp}/out", "--video", "{tmp}/out/v.mp4"], "a bag folder holds the bag alone"),
     (["--bag", "{tmp}/in", "-o", "{tmp}/out", "--modalities", "rgb,thermal"], "--bag needs depth"),
     (["--bag", "{tmp}/in", "-o", "{tmp}/out", "--namespace", "a b"], "is not a ROS name"),
-    (["--rgb", "{tmp}/in/rgb/0.png", "-o", "{tmp}/in/rgb/0.png"], "is the input --rgb"),
+    (["--rgb", "{tmp}/in/rgb/0.png", "-o", "{tmp}/in/rgb/0.png"], "is inside the input --rgb"),
 ])
 def test_replay_refusals_before_the_model_loads(tmp_path, capsys, args, message):
     """Each refused in one line before anything is read or the model loads (the model named

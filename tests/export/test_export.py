@@ -290,7 +290,7 @@ def _bad_outputs(tmp_path):
         (tmp_path / "ckpt_link.onnx", "is the checkpoint itself"),
         (frames / "imgs" / "m.onnx", "inside the --int8-frames folder"),
         (tmp_path / "file" / "m.onnx", "is not a folder"),
-    ] + ([] if os.geteuid() == 0 else [(ro / "m.onnx", "is not writable")])
+    ] + ([] if os.geteuid() == 0 else [(ro / "m.onnx", "not writable")])
 
 
 def test_outputs_that_cannot_be_written_or_overwrite_an_input_are_refused_first(tmp_path, capsys, monkeypatch):
