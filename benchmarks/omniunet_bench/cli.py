@@ -6,6 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from omniunet_edge.cli.common import entry
 from omniunet_edge.contract import DEFAULT_HEIGHT, DEFAULT_WIDTH, PRECISIONS
 from omniunet_edge.errors import OmniUnetError
 
@@ -83,6 +84,7 @@ def _check_exported_from(model: Path, checkpoint: Path) -> None:
                          f" not from {checkpoint} ({actual[:12]}); the baseline would run another network")
 
 
+@entry("omniunet-bench")
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)

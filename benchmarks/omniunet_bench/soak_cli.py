@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 from omniunet_edge.calibration import Calibration
-from omniunet_edge.cli.common import add_device
+from omniunet_edge.cli.common import add_device, entry
 from omniunet_edge.errors import OmniUnetError
 from omniunet_edge.sample import rig_for_model
 from omniunet_edge.segmenter import Segmenter
@@ -40,6 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+@entry("omniunet-soak")
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.frames < 20:

@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 
 from omniunet_edge.contract import DEFAULT_HEIGHT, DEFAULT_OPSET, DEFAULT_WIDTH, PRECISIONS
-from omniunet_edge.cli.common import setup_logging
+from omniunet_edge.cli.common import entry, setup_logging
 from omniunet_edge.errors import OmniUnetError
 
 
@@ -86,6 +86,7 @@ def default_output(args: argparse.Namespace) -> Path:
     return args.checkpoint.with_name(f"{args.checkpoint.stem}_{args.height}x{args.width}{tag}.onnx")
 
 
+@entry("omniunet-export")
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)

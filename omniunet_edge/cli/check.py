@@ -20,7 +20,7 @@ import sys
 from pathlib import Path
 
 from ..errors import OmniUnetError
-from .common import add_calibration, add_device, check_not_into, check_output, positive_float, positive_int, setup_logging
+from .common import add_calibration, add_device, check_not_into, entry, check_output, positive_float, positive_int, setup_logging
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -51,6 +51,7 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+@entry("omniunet-check")
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging(logging.WARNING)

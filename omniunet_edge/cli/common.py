@@ -1,8 +1,9 @@
 """What every command-line tool of the project shares: the ``--device`` and ``--calibration``
 arguments, argument types (:func:`positive_int`, :func:`positive_float`), the output-path
 check every writer runs before the slow work (:func:`check_output`), atomic writes
-(:func:`write_atomic`), the untrained default model (:func:`default_model`) and the logging
-set-up (one format, on stderr). The CLIs of the exporter and the benchmarks use it too."""
+(:func:`write_atomic`), the untrained default model (:func:`default_model`), the logging
+set-up (one format, on stderr) and how a tool stops on Ctrl-C or SIGTERM (:func:`entry`).
+The CLIs of the exporter and the benchmarks use it too."""
 
 from __future__ import annotations
 
@@ -10,11 +11,13 @@ import argparse
 import importlib.util
 import logging
 import math
+import functools
 import os
+import signal
 import stat
 import subprocess
 import sys
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 
 from .. import files
@@ -27,6 +30,46 @@ log = logging.getLogger(__name__)
 
 #: Image files the CLIs write (OpenCV encoders that are always present).
 IMAGE_OUTPUTS = (".png", ".jpg", ".jpeg", ".bmp")
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (``kill``, systemd stopping a unit), raised in the main thread like Ctrl-C's
+    KeyboardInterrupt so that every ``finally`` and cleanup runs: a half-written bag, video
+    or ``.partial`` export is removed, as for any other failure."""
+
+
+def _terminate(signum, _frame) -> None:
+    raise Terminated()
+
+
+def entry(prog: str) -> Callable[[Callable[..., int]], Callable[..., int]]:
+    """Wrap a CLI's ``main(argv) -> int``: SIGTERM raises :class:`Terminated` while it runs
+    (the previous handler is restored after), and an interruption ends in one line on
+    stderr, exit 130 (Ctrl-C) or 143 (SIGTERM), after the cleanup, instead of a traceback.
+    ``omniunet-serve`` has its own drain and does not use this."""
+
+    def wrap(main: Callable[..., int]) -> Callable[..., int]:
+        @functools.wraps(main)
+        def run(argv: list[str] | None = None) -> int:
+            import threading
+
+            previous = None
+            if threading.current_thread() is threading.main_thread():
+                previous = signal.signal(signal.SIGTERM, _terminate)
+            try:
+                return main(argv)
+            except KeyboardInterrupt as exc:
+                term = isinstance(exc, Terminated)
+                print(f"{prog}: {'terminated (SIGTERM)' if term else 'interrupted'}; partial outputs removed",
+                      file=sys.stderr)
+                return 128 + (signal.SIGTERM if term else signal.SIGINT)
+            finally:
+                if previous is not None:
+                    signal.signal(signal.SIGTERM, previous)
+
+        return run
+
+    return wrap
 
 
 def positive_int(text: str) -> int:

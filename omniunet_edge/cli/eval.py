@@ -16,7 +16,16 @@ from pathlib import Path
 
 from ..contract import MODALITIES
 from ..errors import InputError, OmniUnetError, one_line
-from .common import IMAGE_OUTPUTS, add_device, check_distinct, check_not_into, check_output, positive_int, setup_logging
+from .common import (
+    IMAGE_OUTPUTS,
+    add_device,
+    check_distinct,
+    check_not_into,
+    check_output,
+    entry,
+    positive_int,
+    setup_logging,
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -49,6 +58,7 @@ def parse_modalities(parser: argparse.ArgumentParser, text: str) -> tuple[str, .
     return tuple(m for m in MODALITIES if m in modalities)
 
 
+@entry("omniunet-eval")
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)

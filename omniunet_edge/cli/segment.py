@@ -33,6 +33,7 @@ from .common import (
     check_not_into,
     check_output,
     default_model,
+    entry,
     positive_float,
     setup_logging,
     write_atomic,
@@ -141,6 +142,7 @@ def check_not_inputs(args: argparse.Namespace) -> None:
                     "--model": args.model, "--calibration": args.calibration})
 
 
+@entry("omniunet-segment")
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
