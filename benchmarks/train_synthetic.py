@@ -2,7 +2,7 @@
 machine can make, for measuring what lowering does to weights that have learnt something.
 
     .venv/bin/python benchmarks/train_synthetic.py OUT.pt [--steps 400] [--crop 256x320] [--scenes 48]
-        [--lr 3e-4] [--seed 0] [--small]
+        [--lr 3e-4] [--seed 0] [--small] [--family synthetic|voronoi] [--threads N]
 
 No trained OmniUnet weights are published and nothing here downloads any. This starts from
 timm's Swin init (:func:`omniunet_export.weights.timm_state_dict`, the published architecture;
@@ -16,7 +16,10 @@ does (:class:`~omniunet_edge.registration.Registrar`,
 BatchNorm statistics frozen at the init's (one frame a step has no batch statistics worth
 keeping). It writes a plain ``state_dict``, as the published training code does, and prints
 the loss and the pixel accuracy against the scenes' class maps on held-out scenes (seeds from
-1000) at full size.
+1000) at full size. ``--family voronoi`` trains on another terrain instead
+(:func:`omniunet_bench.voronoi.voronoi_scene`: textured Voronoi patches of the seven BASEPROD
+classes with their own looks, temperatures and relief, sky as void), for checkpoints that owe
+nothing to the runtime's own scenes.
 
 It is not a terrain model: the scenes are a few ellipses on a plane. What it gives is weights
 past initialisation, with the confident logits training leaves, where the random weight sets
@@ -33,23 +36,36 @@ from pathlib import Path
 import numpy as np
 
 HELD_OUT_SEEDS = range(1000, 1002)
+#: the scene families a run can train on (``--family``)
+FAMILIES = ("synthetic", "voronoi")
 
 
-def scene_sample(cal, seed: int):
-    """(image (1, 5, H, W), modalities (3,), labels (H, W)) of a varied synthetic scene,
+def make_scene(cal, seed: int, family: str = "synthetic"):
+    """Raw frames (:class:`~omniunet_edge.sample.SampleFrames`) of one scene of ``family``."""
+    if family == "voronoi":
+        from omniunet_bench.voronoi import voronoi_scene
+
+        return voronoi_scene(cal, seed)
+    from omniunet_edge.sample import synthetic_scene
+
+    return synthetic_scene(cal, seed=seed, vary=True)
+
+
+def scene_sample(cal, seed: int, family: str = "synthetic"):
+    """(image (1, 5, H, W), modalities (3,), labels (H, W)) of a varied scene of ``family``,
     registered, cropped and normalised as the runtime does."""
     from omniunet_edge.normalise import normalise
     from omniunet_edge.registration import Registrar
-    from omniunet_edge.sample import synthetic_scene
 
-    s = synthetic_scene(cal, seed=seed, vary=True)
+    s = make_scene(cal, seed, family)
     reg = Registrar(cal)
     thermal = reg.register(s.thermal, s.depth.astype(np.float64))
     norm = normalise(reg.crop(s.rgb), reg.crop(s.depth), thermal)
     return norm.image, norm.modalities, reg.crop(s.labels).astype(np.int64)
 
 
-def train(out: Path, *, steps: int, crop: tuple[int, int], scenes: int, lr: float, seed: int, small: bool) -> dict:
+def train(out: Path, *, steps: int, crop: tuple[int, int], scenes: int, lr: float, seed: int, small: bool,
+          family: str = "synthetic") -> dict:
     import torch
     from omniunet_export import weights
     from omniunet_export.model import OmniUnet, OmniUnetConfig
@@ -71,7 +87,7 @@ def train(out: Path, *, steps: int, crop: tuple[int, int], scenes: int, lr: floa
         if isinstance(m, torch.nn.BatchNorm2d):
             m.eval()
     t0 = time.perf_counter()
-    pool = [scene_sample(cal, seed * 100_000 + i) for i in range(scenes)]
+    pool = [scene_sample(cal, seed * 100_000 + i, family) for i in range(scenes)]
     print(f"{scenes} scenes of {h}x{w} in {time.perf_counter() - t0:.0f} s", flush=True)
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=0.05)
     warmup = max(1, steps // 10)  # linear warm-up, then cosine decay to 0
@@ -101,14 +117,14 @@ def train(out: Path, *, steps: int, crop: tuple[int, int], scenes: int, lr: floa
     accuracy = []
     with torch.no_grad():
         for s in HELD_OUT_SEEDS:
-            image, mods, labels = scene_sample(cal, s)
+            image, mods, labels = scene_sample(cal, s, family)
             logits = model(torch.from_numpy(image), torch.from_numpy(mods))
             pred = logits.argmax(1)[0].numpy()
             accuracy.append(float(np.mean(pred == labels[OUTPUT_STRIDE // 2::OUTPUT_STRIDE,
                                                          OUTPUT_STRIDE // 2::OUTPUT_STRIDE])))
     out.parent.mkdir(parents=True, exist_ok=True)
     torch.save(model.state_dict(), out)
-    summary = {"steps": steps, "final_loss": float(np.mean(losses[-25:])), "held_out_accuracy": accuracy,
+    summary = {"family": family, "steps": steps, "final_loss": float(np.mean(losses[-25:])), "held_out_accuracy": accuracy,
                "seconds": time.perf_counter() - t0}
     print(f"held-out pixel accuracy (stride {OUTPUT_STRIDE}) {', '.join(f'{100 * a:.2f} %' for a in accuracy)};"
           f" wrote {out}")
@@ -124,6 +140,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--lr", type=float, default=3e-4, help="peak learning rate (default %(default)s)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--small", action="store_true", help="the reduced test architecture at the small rig")
+    p.add_argument("--family", choices=FAMILIES, default="synthetic",
+                   help="scenes to train on: the runtime's own (default) or the Voronoi terrain")
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (default: torch's choice)")
     args = p.parse_args(argv)
     try:
         crop = tuple(int(v) for v in args.crop.lower().split("x"))
@@ -133,7 +152,12 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--crop: HxW, not {args.crop!r}")
     if args.steps < 1 or args.scenes < 1:
         p.error("--steps and --scenes must be at least 1")
-    train(args.out, steps=args.steps, crop=crop, scenes=args.scenes, lr=args.lr, seed=args.seed, small=args.small)
+    if args.threads > 0:
+        import torch
+
+        torch.set_num_threads(args.threads)
+    train(args.out, steps=args.steps, crop=crop, scenes=args.scenes, lr=args.lr, seed=args.seed, small=args.small,
+          family=args.family)
     return 0
 
 

@@ -2,8 +2,8 @@
 
 Imports torch only after the arguments are parsed, so ``--help`` works without it.
 
-INT8 options (``--int8-calibration``, ``--int8-search/--no-int8-search``, ``--int8-budget``)
-pass through to :func:`precision.lower_precision` (see :mod:`int8_search`).
+INT8 options (``--int8-search/--no-int8-search``, ``--int8-max-reverted``) pass through to
+:func:`precision.lower_precision` (see :mod:`int8`).
 
 ``--calibration DIR`` is the deprecated spelling of ``--int8-frames DIR`` (kept for one
 release: it parses to the same option and prints one deprecation line on stderr).
@@ -61,14 +61,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="deprecated alias of --int8-frames, removed in the next release")
     p.add_argument("--int8-symmetric", action="store_true", help="INT8 activations with zero point 0 (TensorRT)")
     p.add_argument("--min-agreement", type=float, help="label agreement with FP32 to require (default: int8 0.99, fp16 0.995)")
-    p.add_argument("--int8-calibration", choices=("minmax", "percentile", "entropy", "auto"), default="auto",
-                   help="INT8 calibration method; auto: the one whose fully quantised graph agrees best with FP32"
-                        " (min-max first, the others only if it misses; default %(default)s)")
     p.add_argument("--int8-search", action=argparse.BooleanOptionalAction, default=True,
-                   help="when the fully quantised INT8 graph misses --min-agreement, keep the most sensitive blocks"
-                        " in FP32 until it holds (default: on)")
-    p.add_argument("--int8-budget", type=float, metavar="SECONDS", dest="int8_budget_s",
-                   help="seconds the INT8 method choice and search may take (default 360)")
+                   help="when the fully quantised INT8 graph misses --min-agreement, NNCF's accuracy control returns"
+                        " the ops that cost most labels to FP32 until it holds (default: on)")
+    p.add_argument("--int8-max-reverted", type=int, metavar="N",
+                   help="at most N ops back in FP32 (default: half the quantised ones)")
     p.add_argument("--check-tensorrt", action="store_true",
                    help="report the graph's TensorRT 10 readiness (given an .onnx: check it only, no export)")
     p.add_argument(
@@ -116,9 +113,8 @@ def main(argv: list[str] | None = None) -> int:
             int8_frames=args.int8_frames,
             int8_symmetric=args.int8_symmetric,
             min_agreement=args.min_agreement,
-            int8_calibration=args.int8_calibration,
             int8_search=args.int8_search,
-            int8_budget_s=args.int8_budget_s,
+            int8_max_reverted=args.int8_max_reverted,
         )
     except OmniUnetError as exc:
         print(f"omniunet-export: {exc}", file=sys.stderr)

@@ -216,9 +216,8 @@ def export_onnx(
     int8_symmetric: bool = False,
     min_agreement: float | None = None,
     calibration: str | Path | None = None,
-    int8_calibration: str = "auto",
     int8_search: bool = True,
-    int8_budget_s: float | None = None,
+    int8_max_reverted: int | None = None,
 ) -> Path:
     """Export an OmniUnet checkpoint to one self-contained, verified ONNX file.
 
@@ -250,12 +249,9 @@ def export_onnx(
             99.5 % FP16).
         calibration: deprecated alias of ``int8_frames`` (DeprecationWarning); removed in
             the next release.
-        int8_calibration: ``"minmax"``, ``"percentile"``, ``"entropy"``, or ``"auto"`` (the
-            one whose fully quantised graph agrees best; see :mod:`int8_search`).
-        int8_search: when the fully quantised graph misses ``min_agreement``, search for the
-            few most sensitive blocks to keep in FP32 (on by default).
-        int8_budget_s: seconds the INT8 method choice and search may take (default
-            :data:`int8_search.SEARCH_BUDGET_S`).
+        int8_search: when the fully quantised graph misses ``min_agreement``, NNCF's accuracy
+            control returns the ops that cost most labels to FP32 (on by default; see :mod:`int8`).
+        int8_max_reverted: at most this many ops back in FP32 (default: half the quantised ones).
 
     Raises:
         CheckpointError: the checkpoint cannot be loaded.
@@ -321,7 +317,7 @@ def export_onnx(
         if precision != "fp32":
             log.info("lowering to %s and checking label agreement with FP32", precision)
             _lower(tmp, info, precision, height, width, int8_frames, int8_symmetric, min_agreement,
-                   int8_calibration, int8_search, int8_budget_s)
+                   int8_search, int8_max_reverted)
         os.replace(tmp, out)
     finally:
         tmp.unlink(missing_ok=True)
@@ -330,16 +326,22 @@ def export_onnx(
 
 def _lower(path: Path, info: ModelInfo, precision: str, height: int, width: int,
            int8_frames: str | Path | None, int8_symmetric: bool, min_agreement: float | None,
-           int8_calibration: str = "auto", int8_search: bool = True, int8_budget_s: float | None = None) -> None:
-    """Replace the verified FP32 file at ``path`` by its ``precision`` graph, metadata kept."""
+           int8_search: bool = True, int8_max_reverted: int | None = None) -> None:
+    """Replace the verified FP32 file at ``path`` by its ``precision`` graph, metadata kept,
+    and log what its gate measured on which kernels (a first check: the device's
+    ``omniunet-check`` against the FP32 export is the verdict that counts)."""
     from .precision import lower_precision
 
     low = path.with_name(path.name + f".{precision}")
     try:
-        lower_precision(path, low, precision, height=height, width=width,
-                        int8_frames=Path(int8_frames) if int8_frames else None, int8_symmetric=int8_symmetric,
-                        min_agreement=min_agreement, int8_calibration=int8_calibration, int8_search=int8_search,
-                        int8_budget_s=int8_budget_s)
+        agreement = lower_precision(path, low, precision, height=height, width=width,
+                                    int8_frames=Path(int8_frames) if int8_frames else None,
+                                    int8_symmetric=int8_symmetric, min_agreement=min_agreement,
+                                    int8_search=int8_search, int8_max_reverted=int8_max_reverted)
+        if agreement.int8 is not None:
+            log.info("int8 gate: %.2f %% label agreement with FP32 on held-out frames, measured on %s; a first"
+                     " check: run omniunet-check on the device against the FP32 export for the verdict",
+                     100 * agreement.mean, agreement.int8.kernels)
         stamp_lowered(low, path, info, precision)
     finally:
         low.unlink(missing_ok=True)

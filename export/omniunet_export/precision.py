@@ -1,14 +1,12 @@
 """Lower-precision graphs from the verified FP32 export: INT8 (static QDQ) and FP16.
 
-* INT8: static quantisation in QDQ format, per-channel symmetric weights, uint8
-  activations (or symmetric int8 ones with zero points 0, which TensorRT requires),
-  covering MatMul/Gemm and Conv/ConvTranspose, calibrated
-  on representative frames: the synthetic scenes, or a user's labelled frames (the INT8
-  frame folder, ``omniunet-export --int8-frames DIR``). Kept in FP32:
-  the last convolution (the logits), the bicubic head, LayerNorm, Softmax and Gelu (never
-  quantised). The calibration method (min-max, percentile, entropy) is chosen by agreement
-  unless fixed, and when the fully quantised graph misses the agreement target a search
-  keeps the few most sensitive blocks in FP32 (:mod:`int8_search`).
+* INT8: NNCF's post-training quantisation in QDQ format (:mod:`int8`): per-channel
+  symmetric weights, uint8 activations (or symmetric int8 ones with zero points 0, which
+  TensorRT requires), SmoothQuant and bias correction, calibrated on representative frames:
+  the synthetic scenes, or a user's labelled frames (the INT8 frame folder,
+  ``omniunet-export --int8-frames DIR``). Kept in FP32: the last convolution (the logits)
+  and the bicubic head. When the fully quantised graph misses the agreement target, NNCF's
+  accuracy control returns the ops that cost most labels to FP32.
 * FP16: weights and arithmetic in FP16, for CUDA/TensorRT. Kept in FP32: LayerNorm, Softmax,
   the resize/argmax head; the graph's inputs and outputs stay float32.
 
@@ -29,19 +27,10 @@ import onnx
 from omniunet_edge import contract
 from omniunet_edge.errors import ExportError
 
-from .int8_search import (
-    CALIBRATIONS,
-    INT8_OPS,
-    Int8Options,
-    Int8Report,
-    PerFrame,
-    calibrate,
-    head_and_logits_nodes,
-    search_int8,
-)
-from .int8_search import quantize as _quantize
+from .int8 import Int8Options, Int8Report, PerFrame, search_int8
+from .int8_graph import INT8_OPS, head_and_logits_nodes
 
-__all__ = ["CALIBRATIONS", "INT8_OPS", "MIN_AGREEMENT", "Agreement", "Int8Options", "Int8Report", "convert_fp16",
+__all__ = ["INT8_OPS", "MIN_AGREEMENT", "Agreement", "Int8Options", "Int8Report", "convert_fp16",
            "frame_source", "gate_frames", "label_agreement", "labelled_frames", "lower_precision", "quantize_int8",
            "synthetic_frames"]
 
@@ -132,27 +121,15 @@ def label_agreement(reference: Path, candidate: Path, frames: Sequence[Frame]) -
 _head_and_logits_nodes = head_and_logits_nodes
 
 
-def quantize_int8(fp32_path: Path, out_path: Path, calibration: Sequence[Frame], symmetric: bool = False,
-                  method: str = "minmax") -> Path:
-    """Static INT8 QDQ of an FP32 export, every quantisable node quantised, calibrated by
-    ``method`` (``"minmax"``, ``"percentile"`` or ``"entropy"``) on ``calibration``; no search.
-
-    Weights are symmetric per-channel int8. Activations are uint8 with a zero point by
-    default, the fast u8s8 path of ONNX Runtime's CPU kernels. With ``symmetric`` they are
-    int8 with zero point 0, which TensorRT requires (slower on the CPU: measured 924 vs 761 ms
-    a frame at 720x900 on the development machine, profiled).
-    """
-    import shutil
-    import tempfile
-
+def quantize_int8(fp32_path: Path, out_path: Path, calibration: Sequence[Frame], symmetric: bool = False) -> Path:
+    """INT8 QDQ of an FP32 export, every op NNCF quantises quantised (no search, no gate),
+    calibrated on ``calibration``; it is measured against FP32 on the calibration frames only
+    because :func:`int8.search_int8` needs held-out ones to report on."""
     if not calibration:
         raise ExportError("INT8 needs calibration frames")
-    work = Path(tempfile.mkdtemp(prefix=".int8.", dir=Path(out_path).parent))
-    try:
-        caches = calibrate(Path(fp32_path), calibration, [method], work)
-        return _quantize(Path(fp32_path), Path(out_path), method, caches[method], (), symmetric)
-    finally:
-        shutil.rmtree(work, ignore_errors=True)
+    search_int8(Path(fp32_path), Path(out_path), calibration, calibration, 0.0,
+                Int8Options(search=False, symmetric=symmetric, measure_latency=False))
+    return Path(out_path)
 
 
 def convert_fp16(fp32_path: Path, out_path: Path) -> Path:
@@ -183,29 +160,29 @@ def gate_frames(fp32_path: Path, height: int, width: int,
 
 def lower_precision(fp32_path: Path, out_path: Path, precision: str, *, height: int, width: int,
                     int8_frames: Path | None = None, int8_symmetric: bool = False,
-                    min_agreement: float | None = None, int8_calibration: str = "auto",
-                    int8_search: bool = True, int8_budget_s: float | None = None) -> Agreement:
+                    min_agreement: float | None = None, int8_search: bool = True,
+                    int8_max_reverted: int | None = None) -> Agreement:
     """Write the ``precision`` ("int8" or "fp16") graph of a verified FP32 export and return
     its label agreement with the FP32 graph on held-out frames (for INT8 with the search's
     report, :attr:`Agreement.int8`).
 
     Calibration frames: :func:`gate_frames`.
 
-    INT8 options (see :mod:`int8_search`): ``int8_calibration`` "minmax", "percentile",
-    "entropy" or "auto" (the best by agreement); ``int8_search``: keep the most sensitive
-    blocks in FP32 until the target holds; ``int8_budget_s``: seconds the method choice and
-    search may take.
+    INT8 options (see :mod:`int8`): ``int8_search``: NNCF's accuracy control returns the
+    most costly ops to FP32 until the target holds; ``int8_max_reverted``: at most that many.
+    The INT8 file is written only where it meets the target.
 
     Raises:
         ExportError: too few frames, or agreement below ``min_agreement`` (default
             :data:`MIN_AGREEMENT`, the targets for the published architecture); for INT8 the
-            one-line message names the methods tried, the search and the best agreement.
+            one-line message names the quantiser, the kernels it was measured on, the search
+            and the best agreement.
     """
     if precision not in MIN_AGREEMENT:
         raise ExportError(f"precision must be fp32, int8 or fp16, got {precision!r}")
     need = MIN_AGREEMENT[precision] if min_agreement is None else min_agreement
-    options = Int8Options(calibration=int8_calibration, search=int8_search, symmetric=int8_symmetric,
-                          budget_s=int8_budget_s) if precision == "int8" else None
+    options = Int8Options(search=int8_search, symmetric=int8_symmetric,
+                          max_reverted=int8_max_reverted) if precision == "int8" else None
     calib, held = gate_frames(fp32_path, height, width, int8_frames)
     report = None
     if precision == "int8":

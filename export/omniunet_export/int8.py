@@ -1,0 +1,293 @@
+"""INT8 through NNCF's ONNX post-training quantisation, gated on label agreement with FP32.
+
+What the library does (nncf >= 3.4, ONNX backend): min-max ranges on the calibration frames,
+SmoothQuant and fast bias correction (``model_type=TRANSFORMER``), Q/DQ placed by its
+transformer patterns; ``preset=MIXED`` (uint8 activations with zero points, the u8s8 path of
+ONNX Runtime's CPU kernels) or ``PERFORMANCE`` for the TensorRT graph (``symmetric``:
+int8 activations with zero point 0, as TensorRT requires). When the fully quantised graph
+misses the target, ``quantize_with_accuracy_control`` ranks the quantised ops by what each
+costs on the held-out frames (the per-frame agreement is its per-item metric) and returns
+ops to FP32 until the target holds (``max_drop = 1 - target``, absolute: FP32 agrees with
+itself on every label), at most :attr:`Int8Options.max_reverted` of them.
+
+What stays here: the frames (calibration and held-out kept apart, :func:`precision.gate_frames`),
+the metric (labels equal to the FP32 graph's, :class:`measure.HeldOut`), the head and logits
+kept out (:func:`head_and_logits_nodes`), the host's weight range (:func:`weight_range`), and
+the report: which groups came back to FP32 (read from the graph NNCF returns, which does not
+list them), what it measured on which kernels, and the one-line refusal.
+
+The figure is the export host's: INT8 numerics depend on the CPU's kernels (VNNI or not), so
+the device's ``omniunet-check`` against the FP32 export is the verdict that counts.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import onnx
+
+from omniunet_edge import memory
+from omniunet_edge.errors import ExportError
+
+from .int8_graph import INT8_OPS, head_and_logits_nodes, node_label, quantisable_groups, quantised_nodes, weights_only_graph
+from .measure import Frame, HeldOut, feeds, host_kernels, latency_ms
+
+log = logging.getLogger(__name__)
+
+#: At most this fraction of the quantised ops may go back to FP32 (None in the options).
+MAX_REVERTED_FRACTION = 0.5
+
+
+@dataclass(frozen=True)
+class Int8Options:
+    """How the INT8 graph is made; the defaults are the export's."""
+
+    #: int8 activations with zero point 0 (TensorRT: NNCF's PERFORMANCE preset) instead of uint8.
+    symmetric: bool = False
+    #: When the fully quantised graph misses the target, NNCF's accuracy control.
+    search: bool = True
+    #: Ops accuracy control may return to FP32 (None: half the quantised ones).
+    max_reverted: int | None = None
+    #: Measure FP32 and INT8 latency (interleaved) on the export host.
+    measure_latency: bool = True
+
+    def __post_init__(self) -> None:
+        if self.max_reverted is not None and self.max_reverted < 0:
+            raise ExportError(f"INT8 max_reverted must be at least 0, got {self.max_reverted}")
+
+
+def weight_range(features: dict, symmetric: bool = False) -> tuple[str, str]:
+    """(NNCF overflow fix, why) for the host's kernels (:func:`omniunet_edge.check.host.cpu_features`).
+
+    ONNX Runtime documents that u8s8 products saturate on x86 AVX2/AVX-512 without VNNI and
+    advises ``reduce_range`` (7-bit weights) there; NNCF's ``OverflowFix.ENABLE`` is that
+    (half the 8-bit range for every MatMul and Conv weight). u8u8 is the other advice; it is
+    not taken because NNCF's presets place signed symmetric weights. With VNNI (or ARM dot
+    product), and for the TensorRT graph, full 8-bit weights."""
+    if symmetric:
+        return "disable", "full 8-bit weights (TensorRT graph)"
+    if features.get("arch", "x86_64").startswith(("x86", "AMD64", "i686")) and not features.get("vnni"):
+        return "enable", "7-bit weights (reduce range: u8s8 saturates without VNNI)"
+    return "disable", "full 8-bit weights (VNNI)" if features.get("vnni") else "full 8-bit weights"
+
+
+class PerFrame:
+    """Label agreement per held-out frame (``per_frame``), its mean and its worst."""
+
+    per_frame: tuple[float, ...]
+
+    @property
+    def mean(self) -> float:
+        return float(np.mean(self.per_frame))
+
+    @property
+    def worst(self) -> float:
+        return float(np.min(self.per_frame))
+
+
+@dataclass(frozen=True)
+class Trial(PerFrame):
+    """A graph measured on the held-out frames: ``fp32``, the quantisable nodes it keeps in FP32
+    that the fully quantised graph quantises."""
+
+    fp32: tuple[str, ...]
+    per_frame: tuple[float, ...]
+
+
+@dataclass
+class Int8Report:
+    """What the INT8 lowering did; ``lower_precision`` attaches it to its :class:`Agreement`."""
+
+    target: float
+    method: str = ""
+    #: The INT8 kernels and ORT provider the figures were measured on (:func:`measure.host_kernels`).
+    kernels: str = ""
+    weight_range: str = ""
+    full: Trial | None = None
+    #: The fully quantised graph with float activations (8-bit weights alone), measured when the
+    #: final graph misses the target.
+    weights_only: Trial | None = None
+    final: Trial | None = None
+    #: Quantised graphs accuracy control measured (full held-out set only), in order.
+    trials: list[Trial] = field(default_factory=list)
+    #: Group -> its nodes the fully quantised graph quantises, in graph order.
+    groups: dict[str, tuple[str, ...]] = field(default_factory=dict)
+    labels: dict[str, str] = field(default_factory=dict)
+    searched: bool = False
+    max_reverted: int = 0
+    latency_ms: dict[str, float] = field(default_factory=dict)
+    calibration_peak_rss_mb: float = float("nan")
+    timings_s: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def met(self) -> bool:
+        return self.final is not None and self.final.mean >= self.target
+
+    @property
+    def kept_nodes(self) -> tuple[str, ...]:
+        return self.final.fp32 if self.final is not None else ()
+
+    @property
+    def kept(self) -> dict[str, tuple[str, ...]]:
+        """Group -> its nodes kept in FP32, for every group with at least one."""
+        return self.kept_by_group(self.kept_nodes)
+
+    def kept_by_group(self, nodes: Sequence[str]) -> dict[str, tuple[str, ...]]:
+        chosen = set(nodes)
+        return {g: tuple(n for n in names if n in chosen) for g, names in self.groups.items() if chosen & set(names)}
+
+    def describe(self, nodes: Sequence[str]) -> str:
+        parts = []
+        for g, kept in self.kept_by_group(nodes).items():
+            whole = len(kept) == len(self.groups[g])
+            parts.append(g if whole else f"{g} [{', '.join(self.part_name(g, n) for n in kept)}]")
+        return ", ".join(parts)
+
+    def part_name(self, group: str, node: str) -> str:
+        """A node's label relative to its group: ``mlp.fc2``, ``matmul_1``, ``conv.double_conv.1``."""
+        return self.labels.get(node, node).removeprefix(group).lstrip(".:") or node
+
+    @property
+    def faster(self) -> bool | None:
+        """Whether the INT8 graph ran faster than FP32 here (None: not measured)."""
+        ms = self.latency_ms
+        return None if not {"fp32", "int8"} <= set(ms) else ms["int8"] < ms["fp32"]
+
+    def refusal(self) -> str:
+        """The one-line reason the graph is refused."""
+        full, best = self.full, self.final
+        head = (f"int8 graph agrees with FP32 on {100 * full.mean:.2f} % of labels (held-out frames) fully quantised"
+                f" ({self.method}; measured on {self.kernels})") if full else "int8: no graph was measured"
+        if not self.searched:
+            tail = "; the accuracy-controlled search was off"
+        else:
+            tail = (f"; NNCF's accuracy control (up to {self.max_reverted} of {sum(map(len, self.groups.values()))}"
+                    f" quantised ops back in FP32, {len(self.trials)} graphs measured)")
+            if best is not None:
+                tail += (f" reached at best {100 * best.mean:.2f} % keeping {len(self.kept_by_group(best.fp32))}"
+                         f" groups ({len(best.fp32)} nodes) in FP32")
+        if self.weights_only is not None:
+            tail += f"; 8-bit weights alone (activations in FP32) agree on {100 * self.weights_only.mean:.2f} %"
+        return f"{head}{tail}; at least {100 * self.target:.2f} % is required"
+
+    def summary(self) -> str:
+        """One line for the log."""
+        f, g = self.full, self.final
+        text = f"int8: {self.method}, {self.weight_range}; measured on {self.kernels}"
+        if g is None or f is None:
+            return text
+        if g.fp32:
+            text += (f"; kept in FP32: {self.describe(g.fp32)} ({len(self.kept)} of {len(self.groups)} groups,"
+                     f" {len(g.fp32)} nodes); agreement {100 * f.mean:.2f} % -> {100 * g.mean:.2f} %")
+        else:
+            text += f"; fully quantised, agreement {100 * g.mean:.2f} %"
+        if self.latency_ms:
+            text += "; ms/frame " + ", ".join(f"{k} {v:.1f}" for k, v in self.latency_ms.items())
+        if self.faster is False:
+            text += "; INT8 runs SLOWER than FP32 on this host: keep the FP32 export here"
+        return text
+
+    def to_dict(self) -> dict[str, object]:
+        def trial(t: Trial | None):
+            return None if t is None else {"fp32": list(t.fp32), "mean": t.mean, "worst": t.worst,
+                                           "per_frame": list(t.per_frame)}
+
+        return {
+            "target": self.target, "method": self.method, "kernels": self.kernels, "weight_range": self.weight_range,
+            "met": self.met, "full": trial(self.full), "weights_only": trial(self.weights_only),
+            "final": trial(self.final), "kept": {g: [self.part_name(g, n) for n in ns] for g, ns in self.kept.items()},
+            "kept_nodes": list(self.kept_nodes), "n_groups": len(self.groups),
+            "n_nodes": sum(len(v) for v in self.groups.values()), "searched": self.searched,
+            "max_reverted": self.max_reverted, "trials": [trial(t) for t in self.trials],
+            "latency_ms": self.latency_ms, "faster_than_fp32": self.faster,
+            "calibration_peak_rss_mb": self.calibration_peak_rss_mb, "timings_s": self.timings_s,
+        }
+
+
+def search_int8(fp32_path: Path, out_path: Path, calibration: Sequence[Frame], held_out: Sequence[Frame],
+                target: float, options: Int8Options | None = None, *, features: dict | None = None) -> Int8Report:
+    """Quantise ``fp32_path`` with NNCF (see the module docstring), measure it on ``held_out``
+    against the FP32 labels, and write it to ``out_path`` only where it meets ``target``;
+    otherwise nothing is written and :meth:`Int8Report.refusal` says why. ``features``: the
+    host's kernels (default :func:`omniunet_edge.check.host.cpu_features`, a seam for tests)."""
+    import nncf
+    from nncf.quantization.advanced_parameters import (
+        AdvancedAccuracyRestorerParameters,
+        AdvancedQuantizationParameters,
+        OverflowFix,
+    )
+
+    from omniunet_edge.check.host import cpu_features
+
+    opts = options or Int8Options()
+    if not calibration:
+        raise ExportError("INT8 needs calibration frames")
+    if not held_out:
+        raise ExportError("INT8 needs held-out frames")
+    features = cpu_features() if features is None else features
+    fix, why = weight_range(features, opts.symmetric)
+    preset = nncf.QuantizationPreset.PERFORMANCE if opts.symmetric else nncf.QuantizationPreset.MIXED
+    report = Int8Report(target=target, kernels=host_kernels(features), weight_range=why,
+                        method=f"NNCF {preset.value} (transformer: SmoothQuant, fast bias correction)")
+    t0 = time.perf_counter()
+    fp32 = onnx.load(str(fp32_path))
+    report.labels = {n.name: node_label(n) for n in fp32.graph.node}
+    held = HeldOut(fp32_path, held_out)
+    full_q: set[str] | None = None
+    candidates = quantisable_groups(fp32)
+
+    def measured(model: onnx.ModelProto, items) -> tuple[float, list[float]]:
+        nonlocal full_q
+        idx = list(items)
+        per = held.per_frame(model, idx)
+        q = quantised_nodes(model)
+        if q and len(idx) == len(held.frames):  # a quantised graph on every frame: a trial
+            if full_q is None:
+                full_q = q
+            report.trials.append(Trial(tuple(n for g in candidates.values() for n in g if n in full_q - q), per))
+        return float(np.mean(per)), list(per)
+
+    common = dict(preset=preset, model_type=nncf.ModelType.TRANSFORMER, subset_size=len(calibration),
+                  ignored_scope=nncf.IgnoredScope(names=head_and_logits_nodes(fp32)),
+                  advanced_quantization_parameters=AdvancedQuantizationParameters(overflow_fix=OverflowFix(fix)))
+    calib = nncf.Dataset(list(calibration), feeds)
+    memory.reset_peak_rss()
+    if opts.search:
+        n_ops = sum(n.op_type in INT8_OPS for n in fp32.graph.node)
+        report.searched = True
+        report.max_reverted = int(n_ops * MAX_REVERTED_FRACTION) if opts.max_reverted is None else opts.max_reverted
+        q = nncf.quantize_with_accuracy_control(
+            fp32, calib, nncf.Dataset(list(range(len(held.frames)))), measured, max_drop=1.0 - target,
+            drop_type=nncf.DropType.ABSOLUTE, advanced_accuracy_restorer_parameters=AdvancedAccuracyRestorerParameters(
+                max_num_iterations=report.max_reverted, ranking_subset_size=1), **common)
+    else:
+        adv = common.pop("advanced_quantization_parameters")
+        q = nncf.quantize(fp32, calib, advanced_parameters=adv, **common)
+        measured(q, range(len(held.frames)))
+    report.calibration_peak_rss_mb = memory.peak_rss_mb()
+    report.timings_s["quantise"] = time.perf_counter() - t0
+    if not report.trials:  # NNCF quantised nothing
+        raise ExportError("int8: NNCF returned a graph with no quantised op")
+    report.groups = {g: tuple(n for n in ns if n in full_q) for g, ns in candidates.items() if set(ns) & full_q}
+    report.full = report.trials[0]
+    final_q = quantised_nodes(q)  # the graph returned: its trial is the last one measured of it
+    report.final = next((t for t in reversed(report.trials)
+                         if set(t.fp32) == {n for ns in report.groups.values() for n in ns} - final_q), None)
+    if report.final is None:  # returned without a full measurement of its own
+        kept = tuple(n for ns in report.groups.values() for n in ns if n not in final_q)
+        report.final = Trial(kept, held.per_frame(q))
+    if not report.met:
+        report.weights_only = Trial((), held.per_frame(weights_only_graph(q)))
+        log.info("%s", report.summary())
+        return report
+    onnx.save(q, str(out_path))
+    if opts.measure_latency:
+        report.latency_ms = latency_ms({"fp32": Path(fp32_path), "int8": Path(out_path)}, held.frames[0])
+    report.timings_s["total"] = time.perf_counter() - t0
+    log.info("%s", report.summary())
+    return report

@@ -1,0 +1,131 @@
+"""Measuring graphs on the export host: labels against the FP32 graph's, latency, node times.
+
+Every figure here comes from ONNX Runtime's CPU provider on the machine that runs it, so it is
+bound to that machine's INT8 kernels (:func:`host_kernels` names them: with or without VNNI,
+AMX, ARM dot product). The device's ``omniunet-check`` against the FP32 export is the verdict
+that counts; these are the export's first check.
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import onnx
+
+from omniunet_edge import contract
+
+#: (image (1, 5, H, W), modalities (3,)): one network input.
+Frame = tuple[np.ndarray, np.ndarray]
+PROVIDER = "CPUExecutionProvider"
+LATENCY_RUNS = 3
+
+
+def session(model: Path | str | onnx.ModelProto):
+    """A CPU session of a file or of an in-memory graph (serialised, as NNCF's examples do)."""
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.log_severity_level = 3
+    source = model.SerializeToString() if isinstance(model, onnx.ModelProto) else str(model)
+    return ort.InferenceSession(source, so, providers=[PROVIDER])
+
+
+def feeds(frame: Frame) -> dict[str, np.ndarray]:
+    return {contract.INPUT_IMAGE: frame[0], contract.INPUT_MODALITIES: frame[1]}
+
+
+def host_kernels(features: dict | None = None) -> str:
+    """The INT8 kernels and provider the figures are measured on, one line, e.g.
+    ``x86 AVX-512 with AVX-512 VNNI, AMX; ONNX Runtime 1.32.0 CPUExecutionProvider``
+    (:func:`omniunet_edge.check.host.cpu_features`, the one reader of the host's kernels)."""
+    import onnxruntime as ort
+
+    from omniunet_edge.check.host import cpu_features
+
+    f = cpu_features() if features is None else features
+    return f"{f['int8_kernels']}; ONNX Runtime {ort.__version__} {PROVIDER}"
+
+
+class HeldOut:
+    """The FP32 graph's labels on the held-out frames, computed once; candidates (files or
+    in-memory graphs) are compared against them."""
+
+    def __init__(self, reference: Path | onnx.ModelProto, frames: Sequence[Frame]) -> None:
+        self.frames = list(frames)
+        sess = session(reference)
+        self.labels = [sess.run([contract.OUTPUT_LABELS], feeds(f))[0] for f in self.frames]
+
+    def per_frame(self, candidate: Path | onnx.ModelProto, which: Sequence[int] | None = None) -> tuple[float, ...]:
+        """Fraction of labels equal to FP32's, per held-out frame (``which``: those indices)."""
+        sess = session(candidate)
+        idx = range(len(self.frames)) if which is None else which
+        return tuple(agreement(sess, self.frames[i], self.labels[i]) for i in idx)
+
+
+def agreement(sess, frame: Frame, reference: np.ndarray) -> float:
+    """Fraction of ``sess``'s labels on ``frame`` equal to ``reference``."""
+    return float(np.mean(sess.run([contract.OUTPUT_LABELS], feeds(frame))[0] == reference))
+
+
+def latency_ms(paths: dict[str, Path], frame: Frame, runs: int = LATENCY_RUNS) -> dict[str, float]:
+    """Median ms a frame of each graph: one warm-up each, then ``runs`` rounds, interleaved."""
+    sessions = {k: session(p) for k, p in paths.items()}
+    f = feeds(frame)
+    times: dict[str, list[float]] = {k: [] for k in sessions}
+    for s in sessions.values():
+        s.run(None, f)
+    for _ in range(runs):
+        for k, s in sessions.items():
+            t0 = time.perf_counter()
+            s.run(None, f)
+            times[k].append(1000 * (time.perf_counter() - t0))
+    return {k: statistics.median(v) for k, v in times.items()}
+
+
+def node_times_ms(path: Path, frame: Frame, runs: int = LATENCY_RUNS) -> dict[str, float]:
+    """ms a frame each node of the optimised graph takes (ORT's profiler, mean of ``runs``
+    runs after one warm-up); fused nodes keep the name of the node they replace."""
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.log_severity_level = 3
+    so.enable_profiling = True
+    so.profile_file_prefix = str(Path(path).with_suffix("")) + "_profile"
+    sess = ort.InferenceSession(str(path), so, providers=[PROVIDER])
+    f = feeds(frame)
+    sess.run(None, f)
+    for _ in range(runs):
+        sess.run(None, f)
+    profile = Path(sess.end_profiling())
+    events = json.loads(profile.read_text())
+    profile.unlink(missing_ok=True)
+    times: dict[str, float] = {}
+    seen_warmup: set[str] = set()
+    for e in events:
+        if e.get("cat") != "Node" or not e.get("name", "").endswith("_kernel_time"):
+            continue
+        name = e["name"][: -len("_kernel_time")]
+        if name not in seen_warmup:  # the first occurrence is the warm-up run
+            seen_warmup.add(name)
+            continue
+        times[name] = times.get(name, 0.0) + e["dur"] / 1000 / runs
+    return times
+
+
+def group_times_ms(times: dict[str, float], groups: dict[str, tuple[str, ...]]) -> dict[str, float]:
+    """Time of each group's nodes (a profiled node counts for a group node of its name or
+    of its name's stem, ``node_conv2d_1_token_224`` for ``node_conv2d_1``)."""
+    owner = {n: g for g, names in groups.items() for n in names}
+    out = dict.fromkeys(groups, 0.0)
+    for name, ms in times.items():
+        stem = name
+        while stem and stem not in owner:
+            stem = stem.rpartition("_")[0]
+        if stem:
+            out[owner[stem]] += ms
+    return out
