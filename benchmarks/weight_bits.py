@@ -6,8 +6,8 @@
 
 ``DIR`` holds the ``SET_fp32.onnx`` graphs ``benchmarks/int8_weight_sets.py --keep DIR`` writes.
 For each graph and bit width ``b`` it rounds the weight of every node the INT8 lowering
-quantises (``int8_search.INT8_OPS`` outside the head, :func:`~omniunet_export.int8_search.quantisable_groups`)
-to ``b`` bits, symmetric per output channel and to nearest (as ``quantize_static`` does its
+quantises (``int8_graph.INT8_OPS`` outside the head, :func:`~omniunet_export.int8_graph.quantisable_groups`)
+to ``b`` bits, symmetric per output channel and to nearest (as the INT8 lowering does its
 8-bit weights), leaves activations and arithmetic in FP32, and measures label agreement with
 the FP32 graph on the gate's held-out frames (:func:`omniunet_export.precision.gate_frames`).
 Weights rounded to FP16 (``fp16w``) are the reference point of a perturbation the FP16 gate
@@ -15,8 +15,9 @@ passes. ``--gptq`` adds ``gptq8``: the MatMul weights (all but a few convolution
 8 bits instead of to nearest, the rest as at 8 bits: whether error-compensating rounding buys
 back what 8 bits cost.
 
-At ``b = 8`` this is the INT8 refusal's "8-bit weights alone" figure: the two must agree, which
-checks this simulation against the real QDQ graph. Agreement at 9 to 12 bits says how far
+At ``b = 8`` this is near the INT8 refusal's "8-bit weights alone" figure, but not equal to it:
+the lowering (NNCF) rescales weights first (SmoothQuant, bias correction), this rounds the
+checkpoint's own. Agreement at 9 to 12 bits says how far
 from 8 bits a graph of these weights must be before weight rounding alone leaves the 99 %
 target reachable: what no choice of calibration or of nodes kept in FP32 can buy back.
 """
@@ -52,9 +53,9 @@ def round_weights(w: np.ndarray, bits: int, axis: int) -> np.ndarray:
 def quantised_weights(model: onnx.ModelProto, nodes: bool = False) -> dict[str, int] | dict[str, str]:
     """{initialiser name: channel axis} of the weights the INT8 lowering quantises (``nodes``:
     {initialiser name: the node it is the weight of})."""
-    from omniunet_export.int8_search import quantisable_groups
+    from omniunet_export.int8_graph import quantisable_groups
 
-    quantised = {n for names in quantisable_groups(model, "node").values() for n in names}
+    quantised = {n for names in quantisable_groups(model).values() for n in names}
     inits = {i.name for i in model.graph.initializer}
     return {n.input[1]: n.name if nodes else CHANNEL_AXIS[n.op_type] for n in model.graph.node
             if n.name in quantised and len(n.input) > 1 and n.input[1] in inits}
@@ -69,7 +70,7 @@ def gptq_matmul_weights(model: onnx.ModelProto, frames, names: dict[str, str]) -
     import copy
     import io
 
-    from omniunet_export.int8_search import _feeds
+    from omniunet_export.measure import feeds as _feeds
     from onnxruntime.quantization.neural_compressor import gptq_quantize
 
     matmuls = {n.name for n in model.graph.node if n.op_type == "MatMul"} & set(names.values())
@@ -90,7 +91,8 @@ def agreement_by_bits(fp32: Path, bits: list[int], height: int, width: int, gptq
     calibrated on the gate's calibration frames and the others rounded to 8 bits ('gptq8')."""
     import onnxruntime as ort
     from omniunet_export import precision
-    from omniunet_export.int8_search import HeldOut, _feeds
+    from omniunet_export.measure import HeldOut
+    from omniunet_export.measure import feeds as _feeds
 
     from omniunet_edge import contract
 

@@ -89,8 +89,9 @@ def render_rate(records: list[tuple[str, RateRecord]]) -> str:
 
 
 def _extended(e: dict | None) -> str:
-    """The extended graph's cell (``int8_search`` step 3b): kept with its time against the
-    plain graph's, or its agreement where it was not kept; '-' where it was not tried."""
+    """The extended graph's cell (the hand-written quantiser's step 3b, in records before
+    issue 20): kept with its time against the plain graph's, or its agreement where it was not
+    kept; '-' where it was not tried (and in NNCF's records, which place Q/DQ themselves)."""
     if not e or not e.get("trial"):
         return "-"
     ms = e.get("ms") or {}
@@ -102,20 +103,25 @@ def _extended(e: dict | None) -> str:
 
 def render_int8(rows: list[tuple[str, dict]]) -> str:
     """One row per weight set of ``benchmarks/int8_weight_sets.py``: agreement fully quantised
-    and after the search, time against FP32 in the same process, what stayed FP32, cost."""
-    head = ("| record | host | weights | size | method | agreement full | 8-bit weights alone"
-            " | agreement final (worst) | gate | FP32 ms | INT8 ms | INT8/FP32 | nodes kept FP32 | extended ops | export s"
-            " | peak RSS MB | FP16 agreement | FP16 ms |")
+    and after the search, time against FP32 and torch eager in the same process, the kernels
+    it ran on, what stayed FP32, cost."""
+    head = ("| record | host | kernels | weights | size | method | agreement full | 8-bit weights alone"
+            " | agreement final (worst) | gate | FP32 ms | INT8 ms | torch ms | INT8/FP32 | INT8/torch"
+            " | nodes kept FP32 | extended ops | export s | peak RSS MB | FP16 agreement | FP16 ms |")
     lines = [head, "|---" * (head.count("|") - 1) + "|"]
     for name, r in rows:
         ms, a, f, h = r["ms_per_frame"], r["agreement"], r["agreement_full"], r.get("fp16")
         wo = r.get("agreement_weights_only")
+        int8, torch = ms.get("int8"), ms.get("torch eager")
         lines.append(
-            f"| {name} | {r.get('host', '-')} | {r['set']} ({r['architecture']}) | {r['size'][0]}x{r['size'][1]}"
+            f"| {name} | {r.get('host', '-')} | {r.get('kernels', '-')} | {r['set']} ({r['architecture']})"
+            f" | {r['size'][0]}x{r['size'][1]}"
             f" | {r['method']} | {100 * f['mean']:.2f} % | {'-' if wo is None else f'{100 * wo:.2f} %'}"
             f" | {100 * a['mean']:.2f} % ({100 * a['worst']:.2f} %)"
-            f" | {'met' if r['met'] else 'refused'} ({100 * r['target']:g} %) | {ms['fp32']:.0f} | {ms['int8']:.0f}"
-            f" | {ms['int8'] / ms['fp32']:.3f} | {r['kept_nodes']}/{r['n_nodes']} | {_extended(r.get('extended'))}"
+            f" | {'met' if r['met'] else 'refused'} ({100 * r['target']:g} %) | {ms['fp32']:.0f} | {_fmt(int8, '.0f')}"
+            f" | {_fmt(torch, '.0f')} | {_fmt(int8 and int8 / ms['fp32'], '.3f')}"
+            f" | {_fmt(int8 and torch and int8 / torch, '.3f')}"
+            f" | {r['kept_nodes']}/{r['n_nodes']} | {_extended(r.get('extended'))}"
             f" | {r['export_s']['total']:.0f}"
             f" | {r['peak_rss_mb']['int8']:.0f}"
             + (" | - | - |" if not h else f" | {100 * h['agreement']['mean']:.2f} % ({'met' if h['met'] else 'refused'})"
@@ -190,7 +196,7 @@ def graph_index(rows: list[tuple[str, dict]]) -> dict[str, Graph]:
         sha = row.get("sha256") or {}
         if "fp32" in sha:
             out[sha["fp32"]] = Graph(row["set"], "fp32", 1.0, True)
-        if "int8" in sha and row.get("agreement"):
+        if sha.get("int8") and row.get("agreement"):
             out[sha["int8"]] = Graph(row["set"], "int8", row["agreement"]["mean"], row["met"])
         fp16 = row.get("fp16")
         if fp16:

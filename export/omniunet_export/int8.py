@@ -23,6 +23,7 @@ the device's ``omniunet-check`` against the FP32 export is the verdict that coun
 from __future__ import annotations
 
 import logging
+import os
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -34,7 +35,14 @@ import onnx
 from omniunet_edge import memory
 from omniunet_edge.errors import ExportError
 
-from .int8_graph import INT8_OPS, head_and_logits_nodes, node_label, quantisable_groups, quantised_nodes, weights_only_graph
+from .int8_graph import (
+    INT8_OPS,
+    head_and_logits_nodes,
+    node_label,
+    quantisable_groups,
+    quantised_nodes,
+    weights_only_graph,
+)
 from .measure import Frame, HeldOut, feeds, host_kernels, latency_ms
 
 log = logging.getLogger(__name__)
@@ -215,6 +223,7 @@ def search_int8(fp32_path: Path, out_path: Path, calibration: Sequence[Frame], h
     against the FP32 labels, and write it to ``out_path`` only where it meets ``target``;
     otherwise nothing is written and :meth:`Int8Report.refusal` says why. ``features``: the
     host's kernels (default :func:`omniunet_edge.check.host.cpu_features`, a seam for tests)."""
+    os.environ.setdefault("OPENVINO_TELEMETRY_OPTOUT", "1")  # the export never reports home
     import nncf
     from nncf.quantization.advanced_parameters import (
         AdvancedAccuracyRestorerParameters,
@@ -224,6 +233,7 @@ def search_int8(fp32_path: Path, out_path: Path, calibration: Sequence[Frame], h
 
     from omniunet_edge.check.host import cpu_features
 
+    nncf.set_log_level(logging.WARNING)  # its per-op lines; the report says what it did
     opts = options or Int8Options()
     if not calibration:
         raise ExportError("INT8 needs calibration frames")

@@ -111,8 +111,9 @@ def test_int8_table_rows(tmp_path):
     text = table.render_int8(rows)
     lines = text.splitlines()
     assert len(lines) == 4
-    assert lines[2] == (f"| x.json | {XEON} | timm (published) | 720x900 | percentile | 90.57 % | 95.00 % | 96.85 %"
-                        " (96.80 %) | refused (99 %) | 1200 | 900 | 0.750 | 85/175 | - | 337 | 7514 | 99.81 % (met) | 700 |")
+    assert lines[2] == (f"| x.json | {XEON} | - | timm (published) | 720x900 | percentile | 90.57 % | 95.00 % | 96.85 %"
+                        " (96.80 %) | refused (99 %) | 1200 | 900 | - | 0.750 | - | 85/175 | - | 337 | 7514"
+                        " | 99.81 % (met) | 700 |")
     assert "| met (99 %) |" in lines[3] and "99.21 %" in lines[3]
 
 

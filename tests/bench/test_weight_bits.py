@@ -1,5 +1,5 @@
-"""``benchmarks/weight_bits.py``: it rounds exactly the weights the INT8 lowering quantises,
-exactly as ``quantize_static`` does at 8 bits, and its rows say what more bits buy."""
+"""``benchmarks/weight_bits.py``: it rounds exactly the weights of the nodes the INT8 lowering
+runs in 8 bits, per output channel to nearest, and its rows say what more bits buy."""
 
 from __future__ import annotations
 
@@ -47,30 +47,19 @@ def test_round_weights_per_channel(wb):
         assert np.isclose(np.abs(q[c]).max(), np.abs(conv[c]).max())
 
 
-def test_eight_bits_are_the_lowerings_own_weights(wb, graphs):
-    """Every weight the QDQ graph dequantises, and no other, is rounded; at 8 bits to the
-    very values its DequantizeLinear gives."""
+def test_it_rounds_the_weights_of_the_nodes_the_lowering_quantises(wb, graphs):
+    """The weights rounded are those of every node NNCF's graph runs in 8 bits that has a
+    weight (not the attention products of two activations), and no other."""
+    from omniunet_export.int8_graph import quantised_nodes
+
     fp32, qdq = graphs
-    model, q = onnx.load(str(fp32)), onnx.load(str(qdq))
-    targets = wb.quantised_weights(model)
-    fp_nodes = {n.name: n for n in model.graph.node}
-    fp_inits = {i.name: numpy_helper.to_array(i) for i in model.graph.initializer}
-    q_inits = {i.name: numpy_helper.to_array(i) for i in q.graph.initializer}
-    producer = {o: n for n in q.graph.node for o in n.output}
-    dequantised = {}
-    for n in q.graph.node:
-        dq = producer.get(n.input[1]) if len(n.input) > 1 else None
-        if n.op_type in wb.CHANNEL_AXIS and dq is not None and dq.op_type == "DequantizeLinear" \
-                and dq.input[0] in q_inits:
-            (axis,) = [a.i for a in dq.attribute if a.name == "axis"]
-            shape = [1] * q_inits[dq.input[0]].ndim
-            shape[axis] = -1
-            dequantised[fp_nodes[n.name].input[1]] = (q_inits[dq.input[0]].astype(np.float32)
-                                                      * q_inits[dq.input[1]].reshape(shape), axis)
-    assert set(dequantised) == set(targets) and len(targets) > 20
-    for name, (values, axis) in dequantised.items():
-        assert axis == targets[name]
-        np.testing.assert_array_equal(wb.round_weights(fp_inits[name], 8, axis), values, err_msg=name)
+    model = onnx.load(str(fp32))
+    inits = {i.name for i in model.graph.initializer}
+    by_name = {n.name: n for n in model.graph.node}
+    with_weight = {n for n in quantised_nodes(onnx.load(str(qdq))) if by_name[n].input[1] in inits}
+    targets = wb.quantised_weights(model, nodes=True)
+    assert set(targets.values()) == with_weight and len(targets) > 20
+    assert all(by_name[node].input[1] == init for init, node in targets.items())
 
 
 def test_rows(wb, tmp_path):

@@ -1,9 +1,11 @@
-"""INT8 that finds its own mixed precision (issue 13), on the reduced architecture at 72x104,
-and the independent weight sets it is measured on.
+"""INT8 through NNCF (issue 20), on the reduced architecture at 72x104, and the independent
+weight sets it is measured on.
 
-The reduced network with the outlier weight set loses ~7 % of labels to full INT8 (the
-published one with the same rule at 128x160: 92.1 % min-max); the search must reach a target
-set above what full quantisation achieves, measured here."""
+Every assertion is a contract, not one host's numerics: INT8 agreement depends on the CPU's
+kernels (VNNI or not), so no test says which figure a graph reaches. They say that the gate
+refuses below its target and writes nothing, that the report agrees with itself and with the
+graph written (re-measured), which nodes the graph runs in 8 bits, and that the host's kernels
+choose the weight range (fake feature dicts for the hosts this one is not)."""
 
 from __future__ import annotations
 
@@ -16,6 +18,10 @@ from omniunet_edge.errors import ExportError
 from ..conftest import SMALL_SIZE
 
 H, W = SMALL_SIZE
+VNNI = {"arch": "x86_64", "flags": ["avx512f", "avx512_vnni"], "vnni": True, "bf16": False, "amx": False,
+        "int8_kernels": "x86 AVX-512 with AVX-512 VNNI"}
+NO_VNNI = {"arch": "x86_64", "flags": ["avx512f"], "vnni": False, "bf16": False, "amx": False,
+           "int8_kernels": "x86 AVX-512 without VNNI"}
 
 
 @pytest.fixture(scope="module")
@@ -37,172 +43,171 @@ def frames(outlier_onnx):
     return gate_frames(outlier_onnx, H, W)
 
 
-@pytest.fixture(scope="module")
-def auto(outlier_onnx, frames, tmp_path_factory):
-    """``auto`` with an unreachable target and no search: every method is measured."""
-    from omniunet_export.int8_search import Int8Options, search_int8
+def _run(outlier_onnx, frames, out, target, features=VNNI, **options):
+    from omniunet_export.int8 import Int8Options, search_int8
 
-    out = tmp_path_factory.mktemp("auto") / "q.onnx"
     calib, held = frames
-    report = search_int8(outlier_onnx, out, calib, held, 1.01, Int8Options(search=False, measure_latency=False))
-    return report, out
+    return search_int8(outlier_onnx, out, calib, held, target, Int8Options(**options), features=features)
 
 
-def test_auto_picks_the_best_measured_method(auto, outlier_onnx, frames):
+@pytest.fixture(scope="module")
+def met(outlier_onnx, frames, tmp_path_factory):
+    """A target every graph meets (0), no search: the fully quantised graph, written."""
+    out = tmp_path_factory.mktemp("met") / "q.onnx"
+    return _run(outlier_onnx, frames, out, 0.0, search=False), out
+
+
+def int8_weights(path) -> list[np.ndarray]:
+    """The int8 weight initialisers a QDQ graph dequantises."""
+    from onnx import numpy_helper
+
+    g = onnx.load(str(path)).graph
+    inits = {i.name: i for i in g.initializer}
+    return [numpy_helper.to_array(inits[n.input[0]]) for n in g.node if n.op_type == "DequantizeLinear"
+            and n.input[0] in inits and inits[n.input[0]].data_type == onnx.TensorProto.INT8
+            and len(inits[n.input[0]].dims) >= 2]
+
+
+def test_the_graph_written_is_the_one_reported(met, outlier_onnx, frames):
+    from omniunet_export.int8_graph import quantised_nodes
+    from omniunet_export.measure import host_kernels
     from omniunet_export.precision import label_agreement
 
-    report, out = auto
-    assert set(report.methods) == {"minmax", "percentile", "entropy"}
-    assert "smoothquant" in report.skipped or "smoothquant" in report.methods  # skipped without neural-compressor
-    assert report.method == max(report.methods, key=report.methods.get)
-    assert report.full.mean == report.methods[report.method] == report.final.mean
-    # The graph written is that method's, measured for real.
-    assert abs(label_agreement(outlier_onnx, out, frames[1]).mean - report.final.mean) < 1e-9
-    assert set(report.calibration_s) == {"minmax", "percentile+entropy"}  # one histogram pass for both
-    assert "the mixed-precision search was off" in report.refusal()
+    r, out = met
+    assert r.met and not r.searched and r.kept_nodes == () and len(r.trials) == 1
+    assert r.final is r.full is r.trials[0] and r.weights_only is None
+    # Re-measured from the file: the report's figure, frame by frame.
+    assert label_agreement(outlier_onnx, out, frames[1]).per_frame == r.final.per_frame
+    # Every node of every group is what the file runs in 8 bits; the head is not among them.
+    graph = onnx.load(str(out))
+    assert {n for ns in r.groups.values() for n in ns} == quantised_nodes(graph) and len(r.groups) > 10
+    from omniunet_export.int8_graph import head_and_logits_nodes
+
+    assert not quantised_nodes(graph) & set(head_and_logits_nodes(onnx.load(str(outlier_onnx))))
+    # It names what it was measured on, and says where INT8 is the slower graph.
+    assert r.kernels == host_kernels(VNNI) and r.kernels in r.summary() and "full 8-bit weights" in r.weight_range
+    assert set(r.latency_ms) == {"fp32", "int8"}
+    assert r.faster == (r.latency_ms["int8"] < r.latency_ms["fp32"])
+    assert ("SLOWER than FP32" in r.summary()) == (not r.faster)
+    d = r.to_dict()
+    assert d["final"]["per_frame"] == list(r.final.per_frame) and d["met"] and d["faster_than_fp32"] == r.faster
 
 
-def test_search_reaches_a_target_full_quantisation_misses(auto, outlier_onnx, frames, tmp_path):
-    from omniunet_export import precision
-
-    full = auto[0].methods["minmax"]
-    assert full < 0.96  # full INT8 loses labels on this set
-    target = round(full + (1 - full) / 3, 4)  # ~95.2 %
+def test_refusal_writes_nothing_and_says_why_in_one_line(outlier_onnx, frames, tmp_path):
     out = tmp_path / "q.onnx"
-    agreement = precision.lower_precision(outlier_onnx, out, "int8", height=H, width=W, min_agreement=target,
-                                          int8_calibration="minmax")
-    r = agreement.int8
-    assert r.searched and r.met and r.method == "minmax" and set(r.methods) == {"minmax"}
-    assert agreement.mean >= target > r.full.mean == full
-    n_nodes = sum(map(len, r.groups.values()))
-    assert 0 < len(r.kept) < len(r.groups) and 0 < len(r.kept_nodes) <= r.max_kept == n_nodes // 2
-    assert set(r.kept_nodes) <= {n for ns in r.groups.values() for n in ns}
-    # Ranked: every group once, alone or in a stage whose blocks were not ranked one by one.
-    assert r.ranking_kind == "measured" and sorted(g for u, _ in r.ranking for g in r.units[u]) == sorted(r.groups)
-    assert r.ranking == sorted(r.ranking, key=lambda us: -us[1])
-    assert r.final.fp32 == r.kept_nodes and not r.final.simulated
-    # The real graph keeps exactly those nodes in FP32: no DequantizeLinear feeds them.
-    g = onnx.load(str(out)).graph
-    dq = {o for n in g.node if n.op_type == "DequantizeLinear" for o in n.output}
-    fed = {n.name: any(i in dq for i in n.input) for n in g.node}
-    assert not any(fed[n] for n in r.kept_nodes)
-    assert all(fed[n] for ns in r.groups.values() for n in ns if n not in set(r.kept_nodes))
-    assert abs(precision.label_agreement(outlier_onnx, out, frames[1]).mean - agreement.mean) < 1e-9
-    # What it reports: the kept groups, and their latency.
-    text = r.summary()
-    assert all(k in text for k in r.kept) and "kept in FP32" in text
-    assert {"fp32", "int8 full", "int8"} <= set(r.latency_ms) and set(r.group_cost_ms) == set(r.kept)
+    r = _run(outlier_onnx, frames, out, 1.0 + 1e-9, features=NO_VNNI, search=False)
+    assert not r.met and not out.exists()
+    msg = r.refusal()
+    assert "\n" not in msg and msg.startswith(f"int8 graph agrees with FP32 on {100 * r.full.mean:.2f} % of labels")
+    assert "measured on x86 AVX-512 without VNNI; ONNX Runtime " in msg
+    assert "the accuracy-controlled search was off" in msg
+    assert f"8-bit weights alone (activations in FP32) agree on {100 * r.weights_only.mean:.2f} %" in msg
+    assert msg.endswith("at least 100.00 % is required")
+    assert "7-bit weights" in r.weight_range and r.to_dict()["weights_only"]["mean"] == r.weights_only.mean
 
 
-def test_refusal_names_the_search_and_its_best(outlier_onnx, tmp_path):
+def test_the_export_refuses_below_its_target_and_leaves_no_file(outlier_onnx, tmp_path):
     from omniunet_export import precision
 
-    with pytest.raises(ExportError) as exc:
-        precision.lower_precision(outlier_onnx, tmp_path / "q.onnx", "int8", height=H, width=W,
-                                  min_agreement=0.99999, int8_calibration="minmax")
-    msg = str(exc.value)
-    assert "\n" not in msg
-    assert msg.startswith("int8 graph agrees with FP32 on ") and "(minmax calibration; tried minmax " in msg
-    assert "the mixed-precision search (21 groups ranked by measured sensitivity, up to 39 of 79 nodes in FP32" in msg
-    assert "reached at best " in msg and msg.endswith("at least 100.00 % is required")
-    best = float(msg.split("reached at best ")[1].split(" %")[0])
-    full = float(msg.split("agrees with FP32 on ")[1].split(" %")[0])
-    assert full < best < 99.999
-    with pytest.raises(ExportError, match=r"the mixed-precision search was off; 8-bit weights alone \(activations in"
-                                          r" FP32\) agree on \d+\.\d\d %; at least 99.00 % is required"):
-        precision.lower_precision(outlier_onnx, tmp_path / "q.onnx", "int8", height=H, width=W,
-                                  int8_calibration="minmax", int8_search=False)
-    with pytest.raises(ExportError, match="time budget spent"):
-        precision.lower_precision(outlier_onnx, tmp_path / "q.onnx", "int8", height=H, width=W,
-                                  int8_calibration="minmax", int8_budget_s=0)
+    out = tmp_path / "q.onnx"
+    with pytest.raises(ExportError, match=r"^int8 graph agrees with FP32 on .*; at least 100\.00 % is required$"):
+        precision.lower_precision(outlier_onnx, out, "int8", height=H, width=W, min_agreement=1.0 + 1e-9,
+                                  int8_search=False)
+    assert not out.exists() and not list(tmp_path.iterdir())
 
 
-def test_weights_alone_are_measured_when_the_target_is_missed(auto, outlier_onnx, frames, tmp_path):
-    """The weights-only graph keeps every weight's DequantizeLinear and no activation's
-    Q/DQ pair; its agreement is in the report and the refusal, and is what that graph gives."""
-    from omniunet_export.int8_search import weights_only_graph
+def test_search_meets_its_target_or_refuses(met, outlier_onnx, frames, tmp_path):
+    """A target above what full quantisation gives: accuracy control returns ops to FP32. Met
+    or not is the host's; either way the report and the file say the same."""
+    from omniunet_export.int8_graph import quantised_nodes
     from omniunet_export.precision import label_agreement
 
-    report, out = auto
-    wo = weights_only_graph(out)
-    g, full = wo.graph, onnx.load(str(out)).graph
-    inits = {i.name for i in g.initializer}
-    assert not [n for n in g.node if n.op_type == "QuantizeLinear"]
-    weight_dq = [n for n in full.node if n.op_type == "DequantizeLinear" and n.input[0] in inits]
-    assert len([n for n in g.node if n.op_type == "DequantizeLinear"]) == len(weight_dq) > 0
-    path = tmp_path / "wo.onnx"
-    onnx.save(wo, str(path))
-    measured = label_agreement(outlier_onnx, path, frames[1])
-    assert abs(report.weights_only.mean - measured.mean) < 1e-9
-    assert report.full.mean < report.weights_only.mean < 1.0  # weights cost labels; activations cost more
-    assert f"8-bit weights alone (activations in FP32) agree on {100 * measured.mean:.2f} %" in report.refusal()
-    assert report.to_dict()["weights_only"]["mean"] == report.weights_only.mean
+    full = met[0].full.mean
+    target = min(1.0, full + (1 - full) / 3)
+    out = tmp_path / "q.onnx"
+    r = _run(outlier_onnx, frames, out, target, max_reverted=3, measure_latency=False)
+    assert r.searched and r.max_reverted == 3 and r.full is r.trials[0] and not r.full.fp32
+    assert 1 <= len(r.trials) <= 1 + 3
+    all_nodes = {n for ns in r.groups.values() for n in ns}
+    assert set(r.kept_nodes) <= all_nodes and r.final in r.trials
+    if r.met:
+        assert r.final.mean >= target and out.exists()
+        assert label_agreement(outlier_onnx, out, frames[1]).per_frame == r.final.per_frame
+        assert quantised_nodes(onnx.load(str(out))) == all_nodes - set(r.kept_nodes)
+        assert all(g in r.summary() for g in r.kept)
+    else:
+        assert not out.exists() and "NNCF's accuracy control (up to 3 of " in r.refusal()
+        assert "reached at best " in r.refusal()
 
 
-def test_an_explicit_method_is_honoured(outlier_onnx, tmp_path):
-    from omniunet_export import precision
+def test_weights_alone_keep_the_weights_and_drop_the_activations(met):
+    from omniunet_export.int8_graph import quantised_nodes, weights_only_graph
 
-    a = precision.lower_precision(outlier_onnx, tmp_path / "q.onnx", "int8", height=H, width=W, min_agreement=0.0,
-                                  int8_calibration="percentile")
-    assert a.int8.method == "percentile" and list(a.int8.methods) == ["percentile"]
-    assert not a.int8.searched and a.int8.skipped == {}
-    with pytest.raises(ExportError, match="calibration must be one of minmax, percentile, entropy, auto"):
-        precision.lower_precision(outlier_onnx, tmp_path / "q.onnx", "int8", height=H, width=W,
-                                  int8_calibration="kl")
+    _, out = met
+    q = onnx.load(str(out))
+    wo = weights_only_graph(q)
+    inits = {i.name for i in q.graph.initializer}
+    weight_dq = [n for n in q.graph.node if n.op_type == "DequantizeLinear" and n.input[0] in inits]
+    assert not [n for n in wo.graph.node if n.op_type == "QuantizeLinear"]
+    assert len([n for n in wo.graph.node if n.op_type == "DequantizeLinear"]) == len(weight_dq) > 0
+    assert quantised_nodes(wo) == set() and quantised_nodes(q)  # no 8-bit activation is left
+    assert len(q.graph.node) == len(onnx.load(str(out)).graph.node)  # a copy: the graph given is untouched
 
 
-def test_the_switchable_graph_reproduces_the_real_graphs(auto, outlier_onnx, frames, tmp_path):
-    from omniunet_export.int8_search import (
-        HeldOut,
-        Simulation,
-        calibrate,
-        quantisable_groups,
-        quantize,
-    )
+@pytest.mark.parametrize("features, symmetric, fix", [
+    (NO_VNNI, False, "enable"), (VNNI, False, "disable"), (NO_VNNI, True, "disable"),
+    ({"arch": "aarch64", "vnni": True, "int8_kernels": "ARM NEON with dot product"}, False, "disable"),
+    ({"arch": "aarch64", "vnni": False, "int8_kernels": "ARM NEON without dot product"}, False, "disable"),
+])
+def test_weight_range_follows_the_hosts_kernels(features, symmetric, fix):
+    from omniunet_export.int8 import weight_range
 
-    groups = quantisable_groups(onnx.load(str(outlier_onnx)))
-    nodes = [n for ns in groups.values() for n in ns]
-    held = HeldOut(outlier_onnx, frames[1])
-    caches = calibrate(outlier_onnx, frames[0], ["minmax"], tmp_path)
-    full = quantize(outlier_onnx, tmp_path / "full.onnx", "minmax", caches["minmax"])
-    sim = Simulation(outlier_onnx, full, nodes, held, tmp_path)
-    assert sim.per_frame([]) == held.per_frame(full)  # all quantised: the real graph
-    assert min(sim.per_frame(nodes)) >= 0.999  # all FP32: the FP32 graph, up to float rounding
-    keep = list(groups["trunk.layers.0.blocks.1"]) + list(groups["up4"])
-    part = quantize(outlier_onnx, tmp_path / "part.onnx", "minmax", caches["minmax"], keep)
-    assert np.allclose(sim.per_frame(keep), held.per_frame(part), atol=3e-3)  # 0.2 % worst seen
+    assert weight_range(features, symmetric)[0] == fix
+
+
+def test_without_vnni_the_weights_use_half_the_range(outlier_onnx, frames, met, tmp_path):
+    """ORT's advice for u8s8 without VNNI (reduce range), taken: every int8 weight within +-64;
+    with VNNI the full range is used (+-127 reached)."""
+    out = tmp_path / "q.onnx"
+    r = _run(outlier_onnx, frames, out, 0.0, features=NO_VNNI, search=False, measure_latency=False)
+    assert r.met and "x86 AVX-512 without VNNI" in r.kernels
+    half, full = int8_weights(out), int8_weights(met[1])
+    assert len(half) == len(full) > 20
+    assert max(int(np.abs(w.astype(np.int32)).max()) for w in half) <= 64
+    assert max(int(np.abs(w.astype(np.int32)).max()) for w in full) == 127
+
+
+def test_symmetric_activations_for_tensorrt(outlier_onnx, frames, tmp_path):
+    out = tmp_path / "q.onnx"
+    r = _run(outlier_onnx, frames, out, 0.0, search=False, measure_latency=False, symmetric=True)
+    assert "performance" in r.method
+    g = onnx.load(str(out)).graph
+    from onnx import numpy_helper
+
+    inits = {i.name: numpy_helper.to_array(i) for i in g.initializer}
+    zps = [inits[n.input[2]] for n in g.node if n.op_type == "QuantizeLinear" and len(n.input) > 2]
+    assert zps and all(z.dtype == np.int8 and not z.any() for z in zps)
 
 
 def test_groups_are_modules_and_the_head_stays_out(outlier_onnx):
-    from omniunet_export.int8_search import head_and_logits_nodes, quantisable_groups
+    from omniunet_export.int8_graph import head_and_logits_nodes, quantisable_groups
 
     model = onnx.load(str(outlier_onnx))
     groups = quantisable_groups(model)
-    assert list(groups)[:3] == ["trunk.patch_embed", "trunk.add_patch_embed_0", "trunk.add_patch_embed_1"] or \
-        set(list(groups)[:3]) == {"trunk.patch_embed", "trunk.add_patch_embed_0", "trunk.add_patch_embed_1"}
+    assert set(list(groups)[:3]) == {"trunk.patch_embed", "trunk.add_patch_embed_0", "trunk.add_patch_embed_1"}
     assert {f"trunk.layers.{i}.blocks.{j}" for i in range(5) for j in range(2)} <= set(groups)
     assert {f"trunk.layers.{i}.downsample" for i in range(4)} | {f"up{k}" for k in range(1, 5)} <= set(groups)
     assert len(groups) == 21 and len(groups["trunk.layers.0.blocks.0"]) == 6 and len(groups["up1"]) == 3
     nodes = [n for ns in groups.values() for n in ns]
     assert len(nodes) == len(set(nodes))
     assert not set(nodes) & set(head_and_logits_nodes(model))
-    assert len(quantisable_groups(model, "node")) == len(nodes)
 
 
-def test_entropy_threshold_is_onnxruntimes():
-    from omniunet_export.int8_search import entropy_threshold
-    from onnxruntime.quantization.calibrate import HistogramCollector
+def test_options_are_checked():
+    from omniunet_export.int8 import Int8Options
 
-    rng = np.random.default_rng(0)
-    c = HistogramCollector("entropy", False, 512, 128, 99.999, "same")
-    data = {"normal": rng.normal(size=20000).astype(np.float32),
-            "relu": np.maximum(rng.normal(size=20000), 0).astype(np.float32),
-            "outliers": np.concatenate([rng.normal(size=20000), 40 * rng.normal(size=20)]).astype(np.float32)}
-    c.collect_value(data)
-    c.collect_value({k: 1.5 * v for k, v in data.items()})  # the histogram grows
-    for h in c.histogram_dict.values():
-        ours, theirs = entropy_threshold(h, 128), c.get_entropy_threshold(h, 128)
-        assert ours[0] == theirs[0] and ours[1] == theirs[1]
+    with pytest.raises(ExportError, match="max_reverted must be at least 0, got -1"):
+        Int8Options(max_reverted=-1)
 
 
 def test_cli_int8_options(tmp_path, monkeypatch):
@@ -218,11 +223,10 @@ def test_cli_int8_options(tmp_path, monkeypatch):
     monkeypatch.setattr(exporter, "export_onnx", fake_export)
     base = ["--untrained", "--precision", "int8", "-o", str(tmp_path / "q.onnx")]
     assert cli.main(base) == 0
-    assert cli.main([*base, "--int8-calibration", "minmax", "--no-int8-search", "--int8-budget", "60"]) == 0
-    assert [(c["int8_calibration"], c["int8_search"], c["int8_budget_s"]) for c in calls] == [
-        ("auto", True, None), ("minmax", False, 60.0)]
+    assert cli.main([*base, "--no-int8-search", "--int8-max-reverted", "5"]) == 0
+    assert [(c["int8_search"], c["int8_max_reverted"]) for c in calls] == [(True, None), (False, 5)]
     with pytest.raises(SystemExit):
-        cli.build_parser().parse_args([*base, "--int8-calibration", "kl"])
+        cli.build_parser().parse_args([*base, "--int8-calibration", "minmax"])  # NNCF calibrates
 
 
 # ---------------------------------------------------------------------------------------
@@ -272,71 +276,3 @@ def test_weight_sets_differ_from_each_other_and_the_rule(sets, small_state_dict,
     ratios = [float(out[k].max()) for k in out if k.endswith(("norm1.weight", "norm2.weight"))]
     assert max(ratios) >= 20 and min(ratios) == 1.0
     assert sum(r >= 20 for r in ratios) >= 5
-
-
-def _ops_quantised(path) -> set[str]:
-    """Op types of the nodes a QDQ graph runs in 8 bits: every input an initialiser or a
-    DequantizeLinear's output, every output read by QuantizeLinear nodes alone."""
-    g = onnx.load(str(path)).graph
-    inits = {i.name for i in g.initializer}
-    dq = {o for n in g.node if n.op_type == "DequantizeLinear" for o in n.output}
-    readers: dict[str, set[str]] = {}
-    for n in g.node:
-        for i in n.input:
-            readers.setdefault(i, set()).add(n.op_type)
-    return {n.op_type for n in g.node if n.op_type not in ("QuantizeLinear", "DequantizeLinear")
-            and all(i in dq or i in inits for i in n.input if i)
-            and all(readers.get(o) == {"QuantizeLinear"} for o in n.output)}
-
-
-def test_extended_graph_where_the_full_one_holds(outlier_onnx, frames, tmp_path):
-    """Full quantisation meets a low target: the extended graph (Add, Transpose, ... quantised
-    too) is measured; it is the one written exactly when it meets the target and ran faster."""
-    from omniunet_export.int8_search import EXTENDED_OPS, Int8Options, search_int8
-    from omniunet_export.precision import label_agreement
-
-    calib, held = frames
-    out = tmp_path / "q.onnx"
-    r = search_int8(outlier_onnx, out, calib, held, 0.5, Int8Options(calibration="minmax"))
-    assert r.met and not r.kept_nodes and r.extended is not None and not r.extended_skipped
-    assert r.extended.mean >= 0.5 and set(r.extended_ms) == {"int8 full", "int8 extended"}
-    assert r.extended_kept == (r.extended_ms["int8 extended"] < r.extended_ms["int8 full"])
-    assert "minmax+extended" in r.calibration_s
-    if r.extended_kept:  # the final time comes from the pair step 3b measured, not a second run
-        assert r.latency_ms["int8"] == pytest.approx(
-            r.latency_ms["int8 full"] + r.extended_ms["int8 extended"] - r.extended_ms["int8 full"])
-    else:
-        assert "int8" not in r.latency_ms
-    written = _ops_quantised(out)
-    assert bool(written & set(EXTENDED_OPS)) == r.extended_kept
-    assert {"MatMul", "Conv"} <= written
-    assert abs(label_agreement(outlier_onnx, out, held).mean - r.final.mean) < 1e-9
-    assert (r.final is r.extended) == r.extended_kept
-    d = r.to_dict()["extended"]
-    assert d["kept"] == r.extended_kept and d["ops"] == list(EXTENDED_OPS) and d["trial"]["mean"] == r.extended.mean
-    assert ("; extended (" if r.extended_kept else "; not extended (") in r.summary()
-
-
-@pytest.mark.parametrize("options, why", [({"extend": False}, "off"), ({"symmetric": True}, "symmetric (TensorRT) activations")])
-def test_extended_graph_not_tried(outlier_onnx, frames, tmp_path, options, why):
-    from omniunet_export.int8_search import EXTENDED_OPS, Int8Options, search_int8
-
-    calib, held = frames
-    r = search_int8(outlier_onnx, tmp_path / "q.onnx", calib, held, 0.5,
-                    Int8Options(calibration="minmax", measure_latency=False, **options))
-    assert r.met and r.extended is None and r.extended_skipped == why
-    assert not _ops_quantised(tmp_path / "q.onnx") & set(EXTENDED_OPS)
-
-
-def test_extended_graph_forced_on_a_small_graph(outlier_onnx, frames, tmp_path):
-    """The extended graph itself, whatever the timing: its extra ops carry Q/DQ and its
-    agreement is the one the report gives."""
-    from omniunet_export.int8_search import EXTENDED_OPS, INT8_OPS, HeldOut, calibrate, quantize
-
-    calib, held = frames
-    ops = (*INT8_OPS, *EXTENDED_OPS)
-    cache = calibrate(outlier_onnx, calib[:2], ["minmax"], tmp_path, op_types=ops, tag="+x")["minmax"]
-    assert cache.name == "calibration_minmax+x.json"
-    path = quantize(outlier_onnx, tmp_path / "x.onnx", "minmax", cache, op_types=ops)
-    assert {"Add", "Transpose", "Reshape"} <= _ops_quantised(path)
-    assert 0.5 < float(np.mean(HeldOut(outlier_onnx, held).per_frame(path))) <= 1.0
