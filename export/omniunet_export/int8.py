@@ -41,6 +41,7 @@ from .int8_graph import (
     node_label,
     quantisable_groups,
     quantised_nodes,
+    signed_activations,
     weights_only_graph,
 )
 from .measure import Frame, HeldOut, feeds, host_kernels, latency_ms
@@ -253,6 +254,8 @@ def search_int8(fp32_path: Path, out_path: Path, calibration: Sequence[Frame], h
 
     def measured(model: onnx.ModelProto, items) -> tuple[float, list[float]]:
         nonlocal full_q
+        if opts.symmetric:  # measure the graph that is written: TensorRT's signed Q/DQ
+            signed_activations(model)
         idx = list(items)
         per = held.per_frame(model, idx)
         q = quantised_nodes(model)
@@ -279,6 +282,8 @@ def search_int8(fp32_path: Path, out_path: Path, calibration: Sequence[Frame], h
         adv = common.pop("advanced_quantization_parameters")
         q = nncf.quantize(fp32, calib, advanced_parameters=adv, **common)
         measured(q, range(len(held.frames)))
+    if opts.symmetric:
+        signed_activations(q)  # in place, idempotent: NNCF's graph after its last measurement
     report.calibration_peak_rss_mb = memory.peak_rss_mb()
     report.timings_s["quantise"] = time.perf_counter() - t0
     if not report.trials:  # NNCF quantised nothing

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import re
 
+import numpy as np
+
 import onnx
 
 from omniunet_edge import contract
@@ -127,3 +129,31 @@ def weights_only_graph(model: onnx.ModelProto) -> onnx.ModelProto:
     del g.node[:]
     g.node.extend(kept)
     return model
+
+
+def signed_activations(model: onnx.ModelProto) -> int:
+    """Make every uint8 Q/DQ pair with zero point 0 a signed int8 one in place (scale x
+    255/127, the same range at one bit less), as TensorRT takes signed Q/DQ only; NNCF's
+    PERFORMANCE preset leaves non-negative tensors (the image) unsigned. Returns how many
+    zero points it changed."""
+    from onnx import numpy_helper
+
+    g = model.graph
+    inits = {i.name: i for i in g.initializer}
+    pairs = [n for n in g.node if n.op_type in ("QuantizeLinear", "DequantizeLinear") and len(n.input) > 2
+             and n.input[2] in inits and inits[n.input[2]].data_type == onnx.TensorProto.UINT8]
+    changed: set[str] = set()
+    typed = {v.name: v for v in (*g.value_info, *g.output)}
+    for n in pairs:
+        if n.op_type == "QuantizeLinear" and n.output[0] in typed:  # the 8-bit tensor's declared type
+            typed[n.output[0]].type.tensor_type.elem_type = onnx.TensorProto.INT8
+        zp, scale = inits[n.input[2]], inits[n.input[1]]
+        if numpy_helper.to_array(zp).any():
+            raise ExportError(f"int8: {n.name} has an unsigned zero point other than 0; not a symmetric graph")
+        if zp.name not in changed:
+            zp.CopyFrom(numpy_helper.from_array(numpy_helper.to_array(zp).astype(np.int8), zp.name))
+            changed.add(zp.name)
+        if scale.name not in changed:
+            scale.CopyFrom(numpy_helper.from_array(numpy_helper.to_array(scale) * np.float32(255 / 127), scale.name))
+            changed.add(scale.name)
+    return len([c for c in changed if inits[c].data_type == onnx.TensorProto.INT8])
