@@ -30,9 +30,10 @@ from pathlib import Path
 
 import numpy as np
 
+from omniunet_edge.memory import peak_rss_mb as _peak_rss_mb
+
 from .host import Host
 from .profiles import BenchError
-from .workers import _peak_rss_mb
 
 RATE_SCHEMA = "omniunet-bench-rate/1"
 RATE_RESULTS = Path(__file__).resolve().parent.parent / "results" / "rate"
