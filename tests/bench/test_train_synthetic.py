@@ -61,3 +61,26 @@ def test_bad_arguments(ts, tmp_path, capsys, argv, message):
     with pytest.raises(SystemExit) as exc:
         ts.main([str(tmp_path / "x.pt"), "--small", *argv])
     assert exc.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_the_voronoi_family_is_another_terrain(ts):
+    """Seven terrain classes and void where there is no ground; seeded; not the runtime's
+    scene family (other classes, other looks)."""
+    from omniunet_bench.voronoi import voronoi_scene
+
+    from omniunet_edge.sample import SCENE_CLASSES, SMALL_RIG
+
+    a, b = voronoi_scene(SMALL_RIG, 3), voronoi_scene(SMALL_RIG, 3)
+    assert np.array_equal(a.rgb, b.rgb) and np.array_equal(a.labels, b.labels)
+    assert not np.array_equal(a.labels, voronoi_scene(SMALL_RIG, 4).labels)
+    assert set(np.unique(a.labels)) <= set(range(8)) and np.all(a.depth[a.labels == 0] == 0)
+    seen = set().union(*(np.unique(voronoi_scene(SMALL_RIG, s).labels) for s in range(6)))
+    assert seen - set(SCENE_CLASSES.values())  # classes the runtime's scenes never draw
+    image, mods, labels = ts.scene_sample(SMALL_RIG, 3, "voronoi")
+    assert image.shape == (1, 5, *SMALL_RIG.output_size) and labels.shape == SMALL_RIG.output_size
+
+
+def test_family_is_checked(ts, tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        ts.main([str(tmp_path / "x.pt"), "--small", "--family", "perlin"])
+    assert exc.value.code == 2 and "invalid choice: 'perlin'" in capsys.readouterr().err
