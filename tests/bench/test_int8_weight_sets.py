@@ -61,7 +61,7 @@ def test_the_table_and_the_plot_read_them(run):
     loaded = table.load_weight_set_rows(tmp)
     assert [r for _, r in loaded] == rows
     line = table.render_int8(loaded).splitlines()[2]
-    assert line.startswith(f"| rows.json | {rows[0]['host']} | outlier (small) | 72x104 | ")
+    assert line.startswith(f"| rows.json | {rows[0]['host']} | {rows[0]['kernels']} | outlier (small) | 72x104 | ")
     host, points, target = plot.collect([], loaded, host=rows[0]["host"])
     assert target == rows[0]["target"]
     assert {p.variant for p in points} == {"ORT FP32 (weight-set run)", "ORT INT8 (weight-set run)",
@@ -90,20 +90,20 @@ def test_the_kept_int8_graph_in_the_harness(run, capsys):
 
 def test_a_set_from_a_checkpoint_file(run):
     """``--checkpoint NAME=PATH``: the weights of the file, checked and exported as the export
-    does; the kept outlier checkpoint gives the outlier row's graph and its min-max agreement."""
+    does; the kept outlier checkpoint gives the outlier row's fully quantised agreement."""
     from omniunet_edge.contract import sha256_file
 
     rows, keep, tmp = run
     mod = _script()
     out = tmp / "from_file.json"
     ckpt = keep / "outlier.pt"
-    assert mod.main(["--small", "--sets", "", "--checkpoint", f"again={ckpt}", "--calibration", "minmax",
-                     "--no-search", "--no-fp16", "--runs", "1", "--json", str(out)]) == 0
+    assert mod.main(["--small", "--sets", "", "--checkpoint", f"again={ckpt}", "--target", "0",
+                     "--no-search", "--no-fp16", "--no-torch", "--runs", "1", "--json", str(out)]) == 0
     (r,) = json.loads(out.read_text())
     assert r["set"] == "again" and r["seed"] is None
     assert r["checkpoint"] == {"path": str(ckpt), "sha256": sha256_file(ckpt)}
-    assert r["agreement_full"]["mean"] == rows[0]["methods"]["minmax"]
-    assert r["kept_nodes"] == 0 and r["fp16"] is None
+    assert r["agreement_full"]["mean"] == rows[0]["agreement_full"]["mean"]
+    assert r["kept_nodes"] == 0 and r["fp16"] is None and "torch eager" not in r["ms_per_frame"]
 
 
 @pytest.mark.parametrize("spec, message", [("nosep", "--checkpoint: NAME=PATH, not 'nosep'"),
