@@ -38,7 +38,6 @@ LONG_MARKER = "Long because"
 #: Long modules whose split is another issue's work: (path from the root, owner issue).
 #: Emptied as those land.
 LONG_PENDING = {
-    "export/omniunet_export/int8_search.py": "#20 (INT8 with NNCF)",
 }
 
 

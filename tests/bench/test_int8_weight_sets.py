@@ -23,7 +23,9 @@ def run(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("sets")
     out, keep = tmp / "int8" / "rows.json", tmp / "keep"
     out.parent.mkdir()
-    assert mod.main(["--small", "--sets", "outlier", "--runs", "1", "--json", str(out), "--keep", str(keep)]) == 0
+    # Target 0: what a set reaches is the host's INT8 kernels'; the rows' contract is tested.
+    assert mod.main(["--small", "--sets", "outlier", "--runs", "1", "--target", "0", "--json", str(out),
+                     "--keep", str(keep)]) == 0
     return json.loads(out.read_text()), keep, tmp
 
 
@@ -33,10 +35,15 @@ def test_rows_and_kept_graphs(run):
 
     rows, keep, _ = run
     (r,) = rows
+    from omniunet_export.measure import host_kernels
+    from omniunet_export.precision import gate_frames, label_agreement
+
     assert r["set"] == "outlier" and r["architecture"] == "small" and r["size"] == [72, 104]
-    assert r["agreement_full"]["mean"] < r["target"] <= r["agreement"]["mean"] and r["met"]
-    assert r["agreement_full"]["mean"] < r["agreement_weights_only"] < 1.0
-    assert 0 < r["kept_nodes"] <= r["n_nodes"] // 2
+    assert r["target"] == 0.0 and r["met"] and r["kept_nodes"] == 0 and r["agreement_weights_only"] is None
+    assert r["agreement"]["mean"] == r["agreement_full"]["mean"] and r["kernels"] == host_kernels()
+    fp32, int8 = keep / "outlier_fp32.onnx", keep / "outlier_int8.onnx"
+    held = gate_frames(fp32, 72, 104)[1]
+    assert list(label_agreement(fp32, int8, held).per_frame) == r["agreement"]["per_frame"]
     for precision in ("fp32", "int8", "fp16"):
         path = keep / f"outlier_{precision}.onnx"
         assert ModelInfo.from_metadata(read_metadata(path)).precision == precision
@@ -44,7 +51,9 @@ def test_rows_and_kept_graphs(run):
         assert sha == sha256_file(path)
     assert (keep / "outlier.pt").is_file()
     assert r["fp16"]["met"] and r["fp16"]["agreement"]["mean"] >= r["fp16"]["target"] == 0.995
-    assert set(r["ms_per_frame"]) == {"fp32", "int8"} and r["fp16"]["ms_per_frame"] > 0
+    ms = r["ms_per_frame"]
+    assert set(ms) == {"fp32", "int8", "torch eager"} and r["fp16"]["ms_per_frame"] > 0
+    assert r["int8_vs_torch"] == ms["int8"] / ms["torch eager"] and r["int8_vs_fp32"] == ms["int8"] / ms["fp32"]
 
 
 def test_the_table_and_the_plot_read_them(run):
@@ -52,7 +61,7 @@ def test_the_table_and_the_plot_read_them(run):
     loaded = table.load_weight_set_rows(tmp)
     assert [r for _, r in loaded] == rows
     line = table.render_int8(loaded).splitlines()[2]
-    assert line.startswith(f"| rows.json | {rows[0]['host']} | outlier (small) | 72x104 | ")
+    assert line.startswith(f"| rows.json | {rows[0]['host']} | {rows[0]['kernels']} | outlier (small) | 72x104 | ")
     host, points, target = plot.collect([], loaded, host=rows[0]["host"])
     assert target == rows[0]["target"]
     assert {p.variant for p in points} == {"ORT FP32 (weight-set run)", "ORT INT8 (weight-set run)",
@@ -81,20 +90,20 @@ def test_the_kept_int8_graph_in_the_harness(run, capsys):
 
 def test_a_set_from_a_checkpoint_file(run):
     """``--checkpoint NAME=PATH``: the weights of the file, checked and exported as the export
-    does; the kept outlier checkpoint gives the outlier row's graph and its min-max agreement."""
+    does; the kept outlier checkpoint gives the outlier row's fully quantised agreement."""
     from omniunet_edge.contract import sha256_file
 
     rows, keep, tmp = run
     mod = _script()
     out = tmp / "from_file.json"
     ckpt = keep / "outlier.pt"
-    assert mod.main(["--small", "--sets", "", "--checkpoint", f"again={ckpt}", "--calibration", "minmax",
-                     "--no-search", "--no-fp16", "--runs", "1", "--json", str(out)]) == 0
+    assert mod.main(["--small", "--sets", "", "--checkpoint", f"again={ckpt}", "--target", "0",
+                     "--no-search", "--no-fp16", "--no-torch", "--runs", "1", "--json", str(out)]) == 0
     (r,) = json.loads(out.read_text())
     assert r["set"] == "again" and r["seed"] is None
     assert r["checkpoint"] == {"path": str(ckpt), "sha256": sha256_file(ckpt)}
-    assert r["agreement_full"]["mean"] == rows[0]["methods"]["minmax"]
-    assert r["kept_nodes"] == 0 and r["fp16"] is None
+    assert r["agreement_full"]["mean"] == rows[0]["agreement_full"]["mean"]
+    assert r["kept_nodes"] == 0 and r["fp16"] is None and "torch eager" not in r["ms_per_frame"]
 
 
 @pytest.mark.parametrize("spec, message", [("nosep", "--checkpoint: NAME=PATH, not 'nosep'"),
