@@ -101,12 +101,7 @@ class Agreement(PerFrame):
 
 def label_agreement(reference: Path, candidate: Path, frames: Sequence[Frame]) -> Agreement:
     """Fraction of equal labels between two graphs, per frame, under the CPU provider."""
-    import onnxruntime as ort
-
-    def session(p):
-        so = ort.SessionOptions()
-        so.log_severity_level = 3
-        return ort.InferenceSession(str(p), so, providers=["CPUExecutionProvider"])
+    from .measure import session
 
     a, b = session(reference), session(candidate)
     out = []

@@ -27,10 +27,12 @@ from pathlib import Path
 from numpy.typing import NDArray
 
 from ..checks import MAX_THREADS, check_count, check_flag, check_instance
+from .. import contract
 from ..contract import ModelInfo, sha256_file
 from ..engines import BuildRecord, PrebuiltEngine, build_watch, choose_model_file, ep_context_options, read_metadata
 from ..errors import ModelError, OmniUnetError, ProviderError, one_line
 from ..providers import (
+    CPU,
     CUDA,
     OPENVINO,
     TENSORRT,
@@ -39,6 +41,7 @@ from ..providers import (
     TensorRTConfig,
     available_providers,
     cuda_options,
+    disabled_optimizers,
     openvino_options,
     physical_cores,
     resolve_providers,
@@ -114,10 +117,13 @@ class OnnxRuntimeBackend(Backend):
         self.provider_args = provider_args = self._provider_args(cuda or CUDAConfig(), openvino or OpenVINOConfig(),
                                                                  threads)
         load = self.tensorrt_plan.load_path if self.tensorrt_plan else path
+        #: ORT optimisers this session runs without (:func:`providers.disabled_optimizers`).
+        self.disabled_optimizers = disabled = disabled_optimizers(_precision_of(path), self.providers_requested[0])
         t0 = time.perf_counter()
         with self._watch_engine_build():
             try:
-                self._session = ort.InferenceSession(str(load), so, providers=provider_args)
+                self._session = ort.InferenceSession(str(load), so, providers=provider_args,
+                                                     disabled_optimizers=disabled)
             except Exception as exc:  # onnxruntime raises its own unrelated exception types
                 raise ModelError(one_line(f"cannot load model {load}: {type(exc).__name__}: {exc}"
                                           + _checkpoint_hint(path))) from None
@@ -171,7 +177,9 @@ class OnnxRuntimeBackend(Backend):
         if device != "auto":
             raise ProviderError(f"device 'openvino' refused: {why}; use device='cpu'")
         log.warning("%s; running on the CPU provider", why)
-        self._session = ort.InferenceSession(str(self.path), so, providers=["CPUExecutionProvider"])
+        self.disabled_optimizers = disabled_optimizers(_precision_of(self.path), CPU)
+        self._session = ort.InferenceSession(str(self.path), so, providers=[CPU],
+                                             disabled_optimizers=self.disabled_optimizers)
 
     def _check_provider_created(self, device: str) -> None:
         """ONNX Runtime drops a provider it cannot create (a failed CUDA or TensorRT load, an
@@ -287,6 +295,15 @@ class TensorRTPlan:
         if self.dump:
             log.warning("prebuilt the TensorRT engine of %s as %s in %.0f s", self.model.name,
                         self.engine.context_model, seconds)
+
+
+def _precision_of(path: Path) -> str:
+    """The model's precision from its metadata, read without loading the graph; ``fp32``
+    where it cannot be read (the session's own load then says what is wrong)."""
+    try:
+        return read_metadata(path).get(contract.KEY_PRECISION, "fp32")
+    except ModelError:
+        return "fp32"
 
 
 def tensorrt_plan(model: Path, cfg: TensorRTConfig) -> TensorRTPlan:

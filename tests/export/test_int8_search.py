@@ -13,6 +13,7 @@ import numpy as np
 import onnx
 import pytest
 
+from omniunet_edge import contract
 from omniunet_edge.errors import ExportError
 
 from ..conftest import SMALL_SIZE
@@ -91,6 +92,32 @@ def test_the_graph_written_is_the_one_reported(met, outlier_onnx, frames):
     assert ("SLOWER than FP32" in r.summary()) == (not r.faster)
     d = r.to_dict()
     assert d["final"]["per_frame"] == list(r.final.per_frame) and d["met"] and d["faster_than_fp32"] == r.faster
+
+
+def test_the_runtime_runs_the_int8_graph_as_the_gate_measured_it(met, outlier_onnx, frames):
+    """One rule for both sides (providers.disabled_optimizers): the runtime's CPU session of
+    the INT8 file runs without MatMulAddFusion, as the gate's did, and gives the gate's labels
+    frame for frame; the FP32 file keeps every optimiser."""
+    from omniunet_edge.providers import CPU, CUDA, TENSORRT, disabled_optimizers
+    from omniunet_edge.session import ModelSession
+    from omniunet_export.measure import HeldOut, is_qdq
+
+    r, out = met
+    assert disabled_optimizers("int8") == ["MatMulAddFusion"] == disabled_optimizers("int8", CPU)
+    assert disabled_optimizers("fp32") == [] == disabled_optimizers("fp16")
+    assert disabled_optimizers("int8", TENSORRT) == [] == disabled_optimizers("int8", CUDA)
+    assert is_qdq(out) and not is_qdq(outlier_onnx) and is_qdq(onnx.load(str(out)))
+    m = onnx.load(str(out))  # as the export writes it: the contract metadata says int8
+    meta = {p.key: p.value for p in m.metadata_props}
+    onnx.helper.set_model_props(m, {**meta, contract.KEY_PRECISION: "int8"})
+    written = out.with_name("written_int8.onnx")
+    onnx.save(m, str(written))
+    runtime = ModelSession(written, device="cpu")
+    assert runtime.info.precision == "int8" and runtime.disabled_optimizers == ["MatMulAddFusion"]
+    assert ModelSession(outlier_onnx, device="cpu").disabled_optimizers == []
+    held = HeldOut(outlier_onnx, frames[1])
+    ours = tuple(float(np.mean(runtime.run(image, mods)[0] == ref)) for (image, mods), ref in zip(held.frames, held.labels))
+    assert ours == r.final.per_frame
 
 
 def test_refusal_writes_nothing_and_says_why_in_one_line(outlier_onnx, frames, tmp_path):
