@@ -184,12 +184,29 @@ def default_model(height: int = DEFAULT_HEIGHT, width: int = DEFAULT_WIDTH) -> P
     hint = "making one needs the export extra: pip install '.[export]' in the omniunet-edge checkout"
     if importlib.util.find_spec("torch") is None or importlib.util.find_spec("omniunet_export") is None:
         raise ModelError(f"no --model given and no cached untrained model at {path}; {hint}")
-    log.warning("no --model: exporting the UNTRAINED published architecture to %s (once; ~1 min)", path)
+    log.warning("no --model: exporting the UNTRAINED published architecture to %s (once; about two minutes on"
+                " 2 cores, with its verification)", path)
     warn_if_large()
     path.parent.mkdir(parents=True, exist_ok=True)
+    for stale in path.parent.glob(f".{path.name}.*.partial"):  # an earlier export that was killed
+        stale.unlink(missing_ok=True)
     cmd = [sys.executable, "-m", "omniunet_export.cli", "--untrained",
            "--height", str(height), "--width", str(width), "-o", str(path)]
-    code = subprocess.run(cmd, stdin=subprocess.DEVNULL).returncode
+    child = subprocess.Popen(cmd, stdin=subprocess.DEVNULL)
+    try:
+        code = child.wait()
+    except BaseException:
+        # Interrupted (Ctrl-C, SIGTERM): the child is asked to stop, so that it removes its
+        # .partial file itself; whatever it left is removed here.
+        child.terminate()
+        try:
+            child.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            child.kill()
+            child.wait()
+        for stale in path.parent.glob(f".{path.name}.*.partial"):
+            stale.unlink(missing_ok=True)
+        raise
     if code != 0 or not path.is_file():
         raise ModelError(f"no --model given and making the untrained model at {path} failed"
                          f" (omniunet-export --untrained exited {code}; its line above says why)")

@@ -4,7 +4,11 @@ runtime imports nothing of the exporter), with one-line refusals."""
 
 from __future__ import annotations
 
+import os
+import signal
 import subprocess
+import threading
+import time
 
 import pytest
 
@@ -29,7 +33,7 @@ def test_a_cached_model_is_used_as_it_is(cache_dir, monkeypatch):
     def no_child(*args, **kwargs):
         raise AssertionError("no export when the model is cached")
 
-    monkeypatch.setattr(subprocess, "run", no_child)
+    monkeypatch.setattr(subprocess, "Popen", no_child)
     assert common.default_model(72, 104) == path
 
 
@@ -41,11 +45,34 @@ def test_without_torch_it_says_what_to_install(cache_dir, monkeypatch):
 
 
 def test_a_failed_export_is_one_line_naming_the_command(cache_dir, capfd):
+    stale = cache.untrained_model_path(0, 9).with_name(".omniunet_untrained_0x9.onnx.99999.partial")
+    stale.parent.mkdir(parents=True)
+    stale.write_bytes(b"left by a killed export")
     with pytest.raises(ModelError, match=r"omniunet-export --untrained exited 1; its line above says why") as err:
         common.default_model(0, 9)  # the exporter refuses the size
     assert "\n" not in str(err.value)
     assert "omniunet-export: input size must be positive, got 0x9" in capfd.readouterr().err
-    assert not cache.untrained_model_path(0, 9).exists()
+    assert not cache.untrained_model_path(0, 9).exists() and not stale.exists()
+
+
+def test_an_interrupted_export_leaves_no_partial_file(cache_dir):
+    """Ctrl-C while the child exports: the child is stopped with SIGTERM and removes its
+    .partial file (hundreds of MB in the cache otherwise); the interruption goes on up."""
+    path = cache.untrained_model_path(64, 96)
+
+    def interrupt_once_writing() -> None:
+        deadline = time.monotonic() + 240
+        while time.monotonic() < deadline and not list(path.parent.glob(".*.partial")):
+            time.sleep(0.05)
+        os.kill(os.getpid(), signal.SIGINT)
+
+    t = threading.Thread(target=interrupt_once_writing, daemon=True)
+    t.start()
+    with pytest.raises(KeyboardInterrupt):
+        common.default_model(64, 96)
+        time.sleep(30)  # the export finished before the signal came: wait for it here
+    t.join()
+    assert not path.exists() and list(path.parent.iterdir()) == []
 
 
 def test_the_export_command_makes_the_cached_model(cache_dir):
