@@ -60,8 +60,8 @@ def entry(prog: str) -> Callable[[Callable[..., int]], Callable[..., int]]:
                 return main(argv)
             except KeyboardInterrupt as exc:
                 term = isinstance(exc, Terminated)
-                print(f"{prog}: {'terminated (SIGTERM)' if term else 'interrupted'}; partial outputs removed",
-                      file=sys.stderr)
+                print(f"{prog}: {'terminated (SIGTERM)' if term else 'interrupted'}; unfinished outputs removed"
+                      " (a folder replay keeps its maps, its summary.json marked incomplete)", file=sys.stderr)
                 return 128 + (signal.SIGTERM if term else signal.SIGINT)
             finally:
                 if previous is not None:

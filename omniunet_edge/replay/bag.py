@@ -180,7 +180,7 @@ def replay_bag(
         raise InputError("a bag holds raw frames: the Segmenter needs a calibration")
     out_names = {t: resolve_topic(t, namespace) for t in (*OUTPUT_TOPICS, TOPIC_CAMERA_INFO, TOPIC_DIAGNOSTICS)}
     check_output_bag(out_bag, in_bag)
-    reader, in_storage = _open(in_bag)
+    reader, in_storage = _open(in_bag, salvage)
     say = warn or (lambda line: None)
     summary = BagSummary()
     try:
@@ -291,7 +291,7 @@ def _writer_errors() -> tuple[type[BaseException], ...]:
     return WriterError, SerdeError
 
 
-def _open(in_bag: Path):
+def _open(in_bag: Path, salvage: bool = False):
     """An open rosbags Reader of ``in_bag`` (checked first) and its storage plugin."""
     Reader = _rosbags()[0]
     source, storage = check_bag_path(in_bag)
@@ -299,7 +299,11 @@ def _open(in_bag: Path):
         reader = Reader(source)
         reader.open()
     except Exception as exc:  # rosbags raises its own reader errors
-        raise InputError(one_line(f"cannot read bag {in_bag}: {type(exc).__name__}: {exc}")) from None
+        # A bag cut short where its file cannot even be opened (sqlite's header or index,
+        # MCAP's end magic) has nothing --salvage could read message by message.
+        why = ("; --salvage cannot help: the storage cannot be opened at all, so no message before the damage"
+               " can be read (nothing was written)" if salvage else "")
+        raise InputError(one_line(f"cannot read bag {in_bag}: {type(exc).__name__}: {exc}{why}")) from None
     return reader, storage
 
 

@@ -19,6 +19,7 @@ output must lie outside the input, and is written atomically (no partial ``summa
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 from collections.abc import Callable, Iterable
@@ -279,42 +280,59 @@ def replay_folder(seg, root: str | Path, out_dir: str | Path, *, figures: bool =
                 f"{', ...' if len(gone) > 10 else ''}): they ran without it (flagged)")
     out.mkdir(parents=True, exist_ok=True)
     records: list[dict] = []
-    for i in (progress(ids) if progress else ids):
+
+    def summarise(complete: bool) -> dict:
+        done = [r for r in records if "error" not in r]
+        summary = {
+            "source": str(folder.root), "layout": "baseprod" if folder.registered else "raw",
+            "model": str(seg.model_path), "untrained": seg.info.untrained, "providers": seg.providers,
+            "modalities": list(mods), "complete": complete,
+            "frames": len(ids), "segmented": len(done), "flagged": sum(bool(r["flags"]) for r in done),
+            "skipped": sum("error" in r for r in records), "not_reached": len(ids) - len(records),
+            "mean_total_ms": float(np.mean([r["timings_ms"]["total"] for r in done])) if done else None,
+            "missing": {m: gone for m, gone in missing.items() if gone},
+            "unused": notes,
+            "per_frame": records,
+        }
         try:
-            frames = folder.frames(i, mods)
-            run = seg.segment_registered if folder.registered else seg.segment
-            result = run(*frames)
-            mark = stamp_untrained if stamp else (lambda image: image)
-            _write_png(out / f"{i}.png", mark(result.colorize()))
-            if figures:
-                mask = folder.mask(i)
-                gt = read_mask(mask, seg.info.classes) if mask is not None else None
-                _write_png(out / f"{i}_figure.png",
-                           mark(side_by_side(seg.prepare(*frames, registered=folder.registered), result, gt)))
-        except OmniUnetError as exc:
-            records.append({"id": i, "error": str(exc)})
-            continue
-        records.append({"id": i, "modalities": list(result.modalities), "flags": result.flags,
-                        "timings_ms": {k: round(v, 3) for k, v in result.timings.items()},
-                        "class_fractions": class_fractions(result)})
-        if on_frame is not None:
-            on_frame(result, frames, folder.registered)
-    done = [r for r in records if "error" not in r]
-    summary = {
-        "source": str(folder.root), "layout": "baseprod" if folder.registered else "raw",
-        "model": str(seg.model_path), "untrained": seg.info.untrained, "providers": seg.providers,
-        "modalities": list(mods),
-        "frames": len(ids), "segmented": len(done), "flagged": sum(bool(r["flags"]) for r in done),
-        "skipped": len(records) - len(done),
-        "mean_total_ms": float(np.mean([r["timings_ms"]["total"] for r in done])) if done else None,
-        "missing": {m: gone for m, gone in missing.items() if gone},
-        "unused": notes,
-        "per_frame": records,
-    }
+            write_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+        except FileRefused as exc:
+            raise InputError(f"summary {out / 'summary.json'} {exc.reason}") from None
+        return summary
+
     try:
-        write_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
-    except FileRefused as exc:
-        raise InputError(f"summary {out / 'summary.json'} {exc.reason}") from None
+        for i in (progress(ids) if progress else ids):
+            try:
+                frames = folder.frames(i, mods)
+                run = seg.segment_registered if folder.registered else seg.segment
+                result = run(*frames)
+                mark = stamp_untrained if stamp else (lambda image: image)
+                _write_png(out / f"{i}.png", mark(result.colorize()))
+                if figures:
+                    mask = folder.mask(i)
+                    gt = read_mask(mask, seg.info.classes) if mask is not None else None
+                    _write_png(out / f"{i}_figure.png",
+                               mark(side_by_side(seg.prepare(*frames, registered=folder.registered), result, gt)))
+            except OmniUnetError as exc:
+                # A map an earlier run left under this id is not this run's: removed, so the
+                # folder never shows a map for a frame this run skipped.
+                stale = [p.name for p in (out / f"{i}.png", out / f"{i}_figure.png") if p.is_file()]
+                for name in stale:
+                    (out / name).unlink(missing_ok=True)
+                records.append({"id": i, "error": str(exc), **({"stale_removed": stale} if stale else {})})
+                continue
+            records.append({"id": i, "modalities": list(result.modalities), "flags": result.flags,
+                            "timings_ms": {k: round(v, 3) for k, v in result.timings.items()},
+                            "class_fractions": class_fractions(result)})
+            if on_frame is not None:
+                on_frame(result, frames, folder.registered)
+    except BaseException:
+        # Interrupted (Ctrl-C, SIGTERM) or a bug: the maps written so far are real, and the
+        # summary says which they are and that the run did not finish.
+        with contextlib.suppress(InputError):
+            summarise(complete=False)
+        raise
+    summary = summarise(complete=True)
     return summary
 
 

@@ -31,7 +31,7 @@ def test_entry_turns_interruptions_into_one_line_and_restores_the_handler(capsys
         return 7
 
     assert main(["term"]) == 143
-    assert capsys.readouterr().err == "omniunet-demo: terminated (SIGTERM); partial outputs removed\n"
+    assert capsys.readouterr().err.startswith("omniunet-demo: terminated (SIGTERM); unfinished outputs removed")
     assert main(["int"]) == 130 and "interrupted" in capsys.readouterr().err
     assert main([]) == 7 and seen["handler"] is not before
     assert signal.getsignal(signal.SIGTERM) is before
@@ -58,5 +58,5 @@ def test_sigterm_during_an_export_leaves_no_partial_file(tmp_path):
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 143, err[-2000:]
-    assert err.strip().splitlines()[-1] == "omniunet-export: terminated (SIGTERM); partial outputs removed"
+    assert err.strip().splitlines()[-1].startswith("omniunet-export: terminated (SIGTERM); unfinished outputs removed")
     assert list(tmp_path.iterdir()) == []

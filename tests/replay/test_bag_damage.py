@@ -141,6 +141,16 @@ def test_storage_damage_is_refused_in_one_line_and_nothing_is_written(tmp_path, 
     msg = str(err.value)
     assert "\n" not in msg and str(bag) in msg and ("cannot read bag" in msg or "is damaged" in msg)
     assert not (tmp_path / "out").exists()
+    # With --salvage: either the sets before the damage, or one line saying why none can be.
+    try:
+        summary = replay_bag(seg, bag, tmp_path / "out", salvage=True)
+    except InputError as exc:
+        why = str(exc)
+        assert "--salvage cannot help: the storage cannot be opened at all" in why or (
+            "before its first" in why and "nothing was written" in why), why
+        assert not (tmp_path / "out").exists()
+    else:
+        assert not summary.complete and (tmp_path / "out").is_dir()
 
 
 def test_salvage_keeps_the_sets_before_the_damage(tmp_path, seg):

@@ -61,6 +61,39 @@ def test_raw_folder(tmp_path, seg):
         assert fig.shape[1] > 3 * ref.labels.shape[1]
 
 
+def test_a_rerun_never_leaves_an_earlier_map_for_a_frame_it_skipped(tmp_path, seg):
+    """f003's RGB is corrupt: a map left there by an earlier run (another model, other data)
+    is removed and named, so the folder holds this run's maps only."""
+    raw_folder(tmp_path / "in")
+    out = tmp_path / "out"
+    out.mkdir()
+    for name in ("f003.png", "f003_figure.png"):
+        (out / name).write_bytes(b"an earlier run's map")
+    summary = replay_folder(seg, tmp_path / "in", out, figures=True)
+    assert not (out / "f003.png").exists() and not (out / "f003_figure.png").exists()
+    assert summary["per_frame"][3]["stale_removed"] == ["f003.png", "f003_figure.png"]
+    assert summary["complete"] and summary["not_reached"] == 0
+
+
+def test_an_interrupted_run_says_so_in_its_summary(tmp_path, seg):
+    """Ctrl-C (KeyboardInterrupt; SIGTERM raises it too in the CLIs) after two frames: the two
+    maps stay, and summary.json says the run is incomplete and which frames were not reached."""
+    raw_folder(tmp_path / "in")
+    seen = []
+
+    def stop_after_two(result, frames, registered):
+        seen.append(result)
+        if len(seen) == 2:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        replay_folder(seg, tmp_path / "in", tmp_path / "out", on_frame=stop_after_two)
+    d = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert d["complete"] is False and d["segmented"] == 2 and d["not_reached"] == 2 and d["frames"] == 4
+    assert [r["id"] for r in d["per_frame"]] == ["f000", "f001"]
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["f000.png", "f001.png", "summary.json"]
+
+
 def test_baseprod_folder(tmp_path, seg):
     reg = Registrar(SMALL_CALIBRATION)
     root = tmp_path / "set"
