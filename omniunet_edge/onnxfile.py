@@ -167,3 +167,14 @@ def metadata(path: str | Path) -> dict[str, str]:
                 value = _text(v)
         out[key] = value
     return out
+
+
+def is_qdq(path: str | Path) -> bool:
+    """Whether the file is a QDQ (INT8) graph: it has DequantizeLinear nodes. The one rule
+    for "runs as INT8" (:func:`omniunet_edge.providers.disabled_optimizers`), whatever the
+    metadata says (a graph from ``lower_precision`` still carries its FP32 metadata).
+
+    Raises:
+        OSError, ValueError: as :func:`graph_op_types`.
+    """
+    return "DequantizeLinear" in graph_op_types(path).values()

@@ -28,13 +28,13 @@ TENSORRT = "TensorrtExecutionProvider"
 CUDA = "CUDAExecutionProvider"
 OPENVINO = "OpenVINOExecutionProvider"
 CPU = "CPUExecutionProvider"
-#: ONNX Runtime graph optimisers the CPU provider runs without, by the model's precision.
-#: NNCF's INT8 graph leaves DequantizeLinear -> MatMul -> Add where the Add's output is not
+#: ONNX Runtime graph optimisers the CPU provider runs a QDQ (INT8) graph without. NNCF's
+#: INT8 graph leaves DequantizeLinear -> MatMul -> Add where the Add's output is not
 #: quantised; ORT's MatMulAddFusion (a basic-level fusion) makes a float Gemm of it before the
 #: QDQ transformers can make an integer MatMul. Measured on a Voronoi-trained checkpoint at
 #: 720x900 (docs/int8.md): INT8 1.32x FP32's time with the fusion, 0.82x without, labels equal.
 #: The export gate measures INT8 graphs the same way (omniunet_export.measure.session).
-CPU_DISABLED_OPTIMIZERS: dict[str, tuple[str, ...]] = {"int8": ("MatMulAddFusion",)}
+CPU_DISABLED_OPTIMIZERS_QDQ: tuple[str, ...] = ("MatMulAddFusion",)
 DEVICES = {"tensorrt": TENSORRT, "cuda": CUDA, "openvino": OPENVINO, "cpu": CPU}
 #: What a ``device=`` argument (and every CLI's ``--device``) accepts.
 DEVICE_CHOICES = ("auto", *DEVICES)
@@ -247,8 +247,9 @@ def _flag(v: bool) -> str:
     return "1" if v else "0"
 
 
-def disabled_optimizers(precision: str, provider: str = CPU) -> list[str]:
-    """The ORT graph optimisers a session on ``provider`` runs without for a model of
-    ``precision`` (:data:`CPU_DISABLED_OPTIMIZERS`; none on the GPU providers, whose path
-    is as before: NOT RUN HERE)."""
-    return list(CPU_DISABLED_OPTIMIZERS.get(precision, ())) if provider == CPU else []
+def disabled_optimizers(qdq: bool, provider: str = CPU) -> list[str]:
+    """The ORT graph optimisers a session on ``provider`` runs without: those of
+    :data:`CPU_DISABLED_OPTIMIZERS_QDQ` for a QDQ graph (``qdq``: it has DequantizeLinear
+    nodes, :func:`omniunet_edge.onnxfile.is_qdq`) on the CPU provider; none otherwise (the
+    GPU providers' path is as before: NOT RUN HERE)."""
+    return list(CPU_DISABLED_OPTIMIZERS_QDQ) if qdq and provider == CPU else []

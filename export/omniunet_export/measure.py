@@ -25,30 +25,29 @@ PROVIDER = "CPUExecutionProvider"
 LATENCY_RUNS = 3
 
 
-def session(model: Path | str | onnx.ModelProto, precision: str | None = None):
+def session(model: Path | str | onnx.ModelProto):
     """A CPU session of a file or of an in-memory graph (serialised, as NNCF's examples do),
-    opened as the runtime opens a model of ``precision`` (default: ``int8`` for a QDQ graph,
-    else ``fp32``): without the optimisers :func:`omniunet_edge.providers.disabled_optimizers`
-    names, so the gate's figures are the runtime's."""
+    opened as the runtime opens it: a QDQ graph without the optimisers
+    :func:`omniunet_edge.providers.disabled_optimizers` names, so the gate's figures are the
+    runtime's."""
     import onnxruntime as ort
 
     from omniunet_edge.providers import disabled_optimizers
 
     so = ort.SessionOptions()
     so.log_severity_level = 3
-    if precision is None:
-        precision = "int8" if is_qdq(model) else "fp32"
     source = model.SerializeToString() if isinstance(model, onnx.ModelProto) else str(model)
-    return ort.InferenceSession(source, so, providers=[PROVIDER], disabled_optimizers=disabled_optimizers(precision))
+    return ort.InferenceSession(source, so, providers=[PROVIDER], disabled_optimizers=disabled_optimizers(is_qdq(model)))
 
 
 def is_qdq(model: Path | str | onnx.ModelProto) -> bool:
-    """Whether the graph is a QDQ (INT8) one: it has DequantizeLinear nodes."""
+    """Whether the graph is a QDQ (INT8) one (:func:`omniunet_edge.onnxfile.is_qdq`, the
+    runtime's rule; an in-memory graph by the same test)."""
     if isinstance(model, onnx.ModelProto):
         return any(n.op_type == "DequantizeLinear" for n in model.graph.node)
-    from omniunet_edge.onnxfile import graph_op_types
+    from omniunet_edge.onnxfile import is_qdq as file_is_qdq
 
-    return "DequantizeLinear" in graph_op_types(model).values()
+    return file_is_qdq(model)
 
 
 def feeds(frame: Frame) -> dict[str, np.ndarray]:
@@ -115,7 +114,7 @@ def node_times_ms(path: Path, frame: Frame, runs: int = LATENCY_RUNS) -> dict[st
     from omniunet_edge.providers import disabled_optimizers
 
     sess = ort.InferenceSession(str(path), so, providers=[PROVIDER],
-                                disabled_optimizers=disabled_optimizers("int8" if is_qdq(path) else "fp32"))
+                                disabled_optimizers=disabled_optimizers(is_qdq(path)))
     f = feeds(frame)
     sess.run(None, f)
     for _ in range(runs):

@@ -27,10 +27,10 @@ from pathlib import Path
 from numpy.typing import NDArray
 
 from ..checks import MAX_THREADS, check_count, check_flag, check_instance
-from .. import contract
 from ..contract import ModelInfo, sha256_file
 from ..engines import BuildRecord, PrebuiltEngine, build_watch, choose_model_file, ep_context_options, read_metadata
 from ..errors import ModelError, OmniUnetError, ProviderError, one_line
+from ..onnxfile import is_qdq
 from ..providers import (
     CPU,
     CUDA,
@@ -118,7 +118,7 @@ class OnnxRuntimeBackend(Backend):
                                                                  threads)
         load = self.tensorrt_plan.load_path if self.tensorrt_plan else path
         #: ORT optimisers this session runs without (:func:`providers.disabled_optimizers`).
-        self.disabled_optimizers = disabled = disabled_optimizers(_precision_of(path), self.providers_requested[0])
+        self.disabled_optimizers = disabled = disabled_optimizers(_is_qdq(path), self.providers_requested[0])
         t0 = time.perf_counter()
         with self._watch_engine_build():
             try:
@@ -177,7 +177,7 @@ class OnnxRuntimeBackend(Backend):
         if device != "auto":
             raise ProviderError(f"device 'openvino' refused: {why}; use device='cpu'")
         log.warning("%s; running on the CPU provider", why)
-        self.disabled_optimizers = disabled_optimizers(_precision_of(self.path), CPU)
+        self.disabled_optimizers = disabled_optimizers(_is_qdq(self.path), CPU)
         self._session = ort.InferenceSession(str(self.path), so, providers=[CPU],
                                              disabled_optimizers=self.disabled_optimizers)
 
@@ -297,13 +297,13 @@ class TensorRTPlan:
                         self.engine.context_model, seconds)
 
 
-def _precision_of(path: Path) -> str:
-    """The model's precision from its metadata, read without loading the graph; ``fp32``
-    where it cannot be read (the session's own load then says what is wrong)."""
+def _is_qdq(path: Path) -> bool:
+    """:func:`onnxfile.is_qdq`, False where the graph cannot be walked (the session's own
+    load then says what is wrong with the file)."""
     try:
-        return read_metadata(path).get(contract.KEY_PRECISION, "fp32")
-    except ModelError:
-        return "fp32"
+        return is_qdq(path)
+    except (OSError, ValueError):
+        return False
 
 
 def tensorrt_plan(model: Path, cfg: TensorRTConfig) -> TensorRTPlan:

@@ -232,15 +232,17 @@ def test_cli_passes_int8_frames_to_the_export(tmp_path, capsys, monkeypatch):
 
 def test_export_onnx_calibration_keyword_is_a_deprecated_alias(tmp_path, small_state_dict, monkeypatch):
     lowered = []
+    frames = tmp_path / "frames"  # the model is written beside the frames, never into them
+    frames.mkdir()
     monkeypatch.setattr(exporter, "_lower", lambda path, info, precision, h, w, frames, *a: lowered.append(frames))
     with pytest.warns(DeprecationWarning, match="int8_frames"):
         export_onnx(small_state_dict, tmp_path / "m.onnx", height=64, width=64, precision="int8", verify=False,
-                    calibration=tmp_path)
+                    calibration=frames)
     export_onnx(small_state_dict, tmp_path / "m.onnx", height=64, width=64, precision="int8", verify=False,
-                int8_frames=tmp_path)
-    assert lowered == [tmp_path, tmp_path]
+                int8_frames=frames)
+    assert lowered == [frames, frames]
     with pytest.warns(DeprecationWarning), pytest.raises(TypeError, match="not both"):
-        export_onnx(small_state_dict, tmp_path / "m.onnx", int8_frames=tmp_path, calibration=tmp_path)
+        export_onnx(small_state_dict, tmp_path / "m.onnx", int8_frames=tmp_path, calibration=frames)
 
 
 def test_export_says_what_it_is_doing(small_state_dict, tmp_path, caplog):

@@ -95,29 +95,35 @@ def test_the_graph_written_is_the_one_reported(met, outlier_onnx, frames):
 
 
 def test_the_runtime_runs_the_int8_graph_as_the_gate_measured_it(met, outlier_onnx, frames):
-    """One rule for both sides (providers.disabled_optimizers): the runtime's CPU session of
-    the INT8 file runs without MatMulAddFusion, as the gate's did, and gives the gate's labels
-    frame for frame; the FP32 file keeps every optimiser."""
+    """One rule for both sides (providers.disabled_optimizers on onnxfile.is_qdq): the
+    runtime's CPU session of the INT8 file runs without MatMulAddFusion, as the gate's did,
+    and gives the gate's labels frame for frame, whatever its metadata says; the FP32 file
+    keeps every optimiser."""
+    from omniunet_edge.onnxfile import is_qdq
     from omniunet_edge.providers import CPU, CUDA, TENSORRT, disabled_optimizers
     from omniunet_edge.session import ModelSession
-    from omniunet_export.measure import HeldOut, is_qdq
+    from omniunet_export.measure import HeldOut
+    from omniunet_export.measure import is_qdq as graph_is_qdq
 
     r, out = met
-    assert disabled_optimizers("int8") == ["MatMulAddFusion"] == disabled_optimizers("int8", CPU)
-    assert disabled_optimizers("fp32") == [] == disabled_optimizers("fp16")
-    assert disabled_optimizers("int8", TENSORRT) == [] == disabled_optimizers("int8", CUDA)
-    assert is_qdq(out) and not is_qdq(outlier_onnx) and is_qdq(onnx.load(str(out)))
-    m = onnx.load(str(out))  # as the export writes it: the contract metadata says int8
-    meta = {p.key: p.value for p in m.metadata_props}
-    onnx.helper.set_model_props(m, {**meta, contract.KEY_PRECISION: "int8"})
-    written = out.with_name("written_int8.onnx")
-    onnx.save(m, str(written))
-    runtime = ModelSession(written, device="cpu")
-    assert runtime.info.precision == "int8" and runtime.disabled_optimizers == ["MatMulAddFusion"]
-    assert ModelSession(outlier_onnx, device="cpu").disabled_optimizers == []
+    assert disabled_optimizers(True) == ["MatMulAddFusion"] == disabled_optimizers(True, CPU)
+    assert disabled_optimizers(False) == [] == disabled_optimizers(True, TENSORRT) == disabled_optimizers(True, CUDA)
+    assert is_qdq(out) and not is_qdq(outlier_onnx) and graph_is_qdq(onnx.load(str(out))) and graph_is_qdq(out)
     held = HeldOut(outlier_onnx, frames[1])
-    ours = tuple(float(np.mean(runtime.run(image, mods)[0] == ref)) for (image, mods), ref in zip(held.frames, held.labels))
-    assert ours == r.final.per_frame
+    for meta_precision in (None, "int8"):  # as search_int8 wrote it (FP32 metadata), as the export stamps it
+        path = out
+        if meta_precision is not None:
+            m = onnx.load(str(out))
+            meta = {p.key: p.value for p in m.metadata_props}
+            onnx.helper.set_model_props(m, {**meta, contract.KEY_PRECISION: meta_precision})
+            path = out.with_name("written_int8.onnx")
+            onnx.save(m, str(path))
+        runtime = ModelSession(path, device="cpu")
+        assert runtime.disabled_optimizers == ["MatMulAddFusion"]
+        ours = tuple(float(np.mean(runtime.run(image, mods)[0] == ref))
+                     for (image, mods), ref in zip(held.frames, held.labels))
+        assert ours == r.final.per_frame
+    assert ModelSession(outlier_onnx, device="cpu").disabled_optimizers == []
 
 
 def test_refusal_writes_nothing_and_says_why_in_one_line(outlier_onnx, frames, tmp_path):
