@@ -21,7 +21,11 @@ contract metadata, the device, and the compile properties:
   without the precision hint: a bf16 compile that found the f32 blob of the same file loaded
   it and gave NaN logits (0.01 % of labels equal at 720x900; the gate refused it), so the
   precisions never share a folder.
-- ``CPU_DENORMALS_OPTIMIZATION`` with ``flush_denormals``, as ONNX Runtime's FTZ/DAZ.
+- ``CPU_DENORMALS_OPTIMIZATION`` is never set, whatever ``flush_denormals`` says: OpenVINO
+  2026.5 sets FTZ/DAZ on the *calling* thread with it (measured: after the compile, the
+  embedding process's main thread read 1e-320 as 0, so a hostile rig file's 1e-320 focal
+  length and a 1e308 translation passed the calibration's own checks). ONNX Runtime's flag
+  touches its own worker threads only.
 """
 
 from __future__ import annotations
@@ -89,8 +93,8 @@ def openvino_plan(path: Path, cfg: OpenVINOConfig, *, threads: int | None = None
              "INFERENCE_PRECISION_HINT": cfg.precision}
     if cfg.model_cache:
         props["CACHE_DIR"] = str((cfg.cache_dir or openvino_dir()) / f"compiled-{cfg.precision}")
-    if flush_denormals and cfg.device_type == "CPU":
-        props["CPU_DENORMALS_OPTIMIZATION"] = "YES"
+    # flush_denormals is not passed on: see the module docstring (it would flip the caller's
+    # own thread to FTZ/DAZ).
     return OpenVINOPlan(path, cfg.device_type, props, cfg.precision, dict(metadata))
 
 
@@ -143,7 +147,8 @@ class OpenVINOBackend(Backend):
             default); another device is ONNX Runtime's.
         threads: OpenVINO's inference threads; default the physical cores.
         openvino: device, precision and compiled-model cache (:class:`OpenVINOConfig`).
-        flush_denormals: OpenVINO's CPU flushes denormals (as ONNX Runtime's FTZ/DAZ).
+        flush_denormals: accepted as the other backends do, never passed to OpenVINO (it would set
+            FTZ/DAZ on the calling thread: the module docstring).
         reference: the ONNX Runtime CPU backend the parity run compares with; default a new
             one on the same file, dropped after the check.
 

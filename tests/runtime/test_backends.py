@@ -65,8 +65,7 @@ def test_openvino_plan_is_f32_latency_cached_without_openvino(small_onnx, cache,
     monkeypatch.setitem(sys.modules, "openvino", None)  # the plan is file work only
     plan = openvino_plan(small_onnx, OpenVINOConfig(), threads=3, flush_denormals=True)
     assert plan.properties == {"PERFORMANCE_HINT": "LATENCY", "INFERENCE_NUM_THREADS": "3",
-                               "INFERENCE_PRECISION_HINT": "f32", "CACHE_DIR": str(cache / "openvino" / "compiled-f32"),
-                               "CPU_DENORMALS_OPTIMIZATION": "YES"}
+                               "INFERENCE_PRECISION_HINT": "f32", "CACHE_DIR": str(cache / "openvino" / "compiled-f32")}
     assert plan.device == "CPU" and plan.cache_dir == cache / "openvino" / "compiled-f32"
     assert plan.metadata["omniunet.precision"] == "fp32"
     # OpenVINO's blob cache does not key on the precision hint: each precision has its own folder
@@ -162,6 +161,23 @@ def test_openvino_backend_gives_onnxruntimes_outputs(untrained_onnx, cache):
     assert out[contract.OUTPUT_LOGITS].shape == contract.logits_shape(*SMALL_SIZE, ov.info.n_classes)
     assert ov.warmup() > 0
     assert any((cache / "openvino").iterdir())  # the compiled model, cached
+
+
+@needs_openvino
+def test_openvino_leaves_the_callers_floats_alone(untrained_onnx, cache):
+    """Denormal flushing asked for: the caller's own thread still computes with denormals
+    (OpenVINO's CPU_DENORMALS_OPTIMIZATION would set FTZ/DAZ on it: a 1e-320 focal length then
+    read as 0 in the calibration's checks)."""
+    from omniunet_edge.backends.openvino import OpenVINOBackend
+
+    tiny = float("1e-320")
+    assert tiny * 1.0 != 0.0
+    try:
+        ov = OpenVINOBackend(untrained_onnx, flush_denormals=True)
+    except ProviderError as exc:
+        pytest.skip(f"OpenVINO refuses this model on this host: {exc}")
+    ov.run(*seeded_feeds(SMALL_SIZE, seed=5))
+    assert tiny * 1.0 != 0.0 and "CPU_DENORMALS_OPTIMIZATION" not in ov.plan.properties
 
 
 @needs_openvino
