@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import functools
 import logging
 import math
-import functools
 import os
 import signal
 import stat
@@ -145,11 +145,9 @@ def check_not_into(outputs: dict[str, Path | None], inputs: dict[str, Path | Non
     Raises:
         InputError: one line naming both.
     """
-    from ..files import within
-
     for flag, out in outputs.items():
         for name, path in inputs.items():
-            if out is not None and path is not None and within(out, path):
+            if out is not None and path is not None and files.within(out, path):
                 raise InputError(f"{flag} {out} is inside the input {name} {path}: the run would overwrite what it"
                                  " reads; choose a path outside it")
 
@@ -188,8 +186,7 @@ def default_model(height: int = DEFAULT_HEIGHT, width: int = DEFAULT_WIDTH) -> P
                 " 2 cores, with its verification)", path)
     warn_if_large()
     path.parent.mkdir(parents=True, exist_ok=True)
-    for stale in path.parent.glob(f".{path.name}.*.partial"):  # an earlier export that was killed
-        stale.unlink(missing_ok=True)
+    _remove_partials(path)  # an earlier export that was killed
     cmd = [sys.executable, "-m", "omniunet_export.cli", "--untrained",
            "--height", str(height), "--width", str(width), "-o", str(path)]
     child = subprocess.Popen(cmd, stdin=subprocess.DEVNULL)
@@ -204,13 +201,34 @@ def default_model(height: int = DEFAULT_HEIGHT, width: int = DEFAULT_WIDTH) -> P
         except subprocess.TimeoutExpired:
             child.kill()
             child.wait()
-        for stale in path.parent.glob(f".{path.name}.*.partial"):
-            stale.unlink(missing_ok=True)
+        _remove_partials(path, child.pid)
         raise
     if code != 0 or not path.is_file():
         raise ModelError(f"no --model given and making the untrained model at {path} failed"
                          f" (omniunet-export --untrained exited {code}; its line above says why)")
     return path
+
+
+def _remove_partials(path: Path, pid: int | None = None) -> None:
+    """Remove the exporter's ``.NAME.PID.partial`` files beside ``path``: process ``pid``'s,
+    or (no ``pid``) those of processes that no longer run. Another process exporting the
+    same model at the same moment keeps its file."""
+    for f in path.parent.glob(f".{path.name}.*.partial"):
+        owner = f.name[len(path.name) + 2: -len(".partial")]
+        if not owner.isdigit():
+            continue
+        if pid is not None:
+            stale = int(owner) == pid
+        else:
+            try:
+                os.kill(int(owner), 0)
+                stale = False
+            except ProcessLookupError:
+                stale = True
+            except OSError:  # it runs, under another user
+                stale = False
+        if stale:
+            f.unlink(missing_ok=True)
 
 
 #: The loggers of the three packages.

@@ -7,6 +7,7 @@ from __future__ import annotations
 import os
 import signal
 import subprocess
+import sys
 import threading
 import time
 
@@ -45,14 +46,19 @@ def test_without_torch_it_says_what_to_install(cache_dir, monkeypatch):
 
 
 def test_a_failed_export_is_one_line_naming_the_command(cache_dir, capfd):
-    stale = cache.untrained_model_path(0, 9).with_name(".omniunet_untrained_0x9.onnx.99999.partial")
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()  # a PID that no longer runs
+    stale = cache.untrained_model_path(0, 9).with_name(f".omniunet_untrained_0x9.onnx.{dead.pid}.partial")
     stale.parent.mkdir(parents=True)
     stale.write_bytes(b"left by a killed export")
+    running = stale.with_name(f".omniunet_untrained_0x9.onnx.{os.getpid()}.partial")
+    running.write_bytes(b"another export, still running")
     with pytest.raises(ModelError, match=r"omniunet-export --untrained exited 1; its line above says why") as err:
         common.default_model(0, 9)  # the exporter refuses the size
     assert "\n" not in str(err.value)
     assert "omniunet-export: input size must be positive, got 0x9" in capfd.readouterr().err
     assert not cache.untrained_model_path(0, 9).exists() and not stale.exists()
+    assert running.read_bytes() == b"another export, still running"  # its process still runs
 
 
 def test_an_interrupted_export_leaves_no_partial_file(cache_dir):
