@@ -107,12 +107,12 @@ def node_times_ms(path: Path, frame: Frame, runs: int = LATENCY_RUNS) -> dict[st
     runs after one warm-up); fused nodes keep the name of the node they replace."""
     import onnxruntime as ort
 
+    from omniunet_edge.providers import disabled_optimizers
+
     so = ort.SessionOptions()
     so.log_severity_level = 3
     so.enable_profiling = True
     so.profile_file_prefix = str(Path(path).with_suffix("")) + "_profile"
-    from omniunet_edge.providers import disabled_optimizers
-
     sess = ort.InferenceSession(str(path), so, providers=[PROVIDER],
                                 disabled_optimizers=disabled_optimizers(is_qdq(path)))
     f = feeds(frame)

@@ -117,8 +117,10 @@ class OnnxRuntimeBackend(Backend):
         self.provider_args = provider_args = self._provider_args(cuda or CUDAConfig(), openvino or OpenVINOConfig(),
                                                                  threads)
         load = self.tensorrt_plan.load_path if self.tensorrt_plan else path
-        #: ORT optimisers this session runs without (:func:`providers.disabled_optimizers`).
-        self.disabled_optimizers = disabled = disabled_optimizers(_is_qdq(path), self.providers_requested[0])
+        #: Whether the graph is a QDQ (INT8) one, and the ORT optimisers this session runs
+        #: without for it (:func:`providers.disabled_optimizers`).
+        self.qdq = _is_qdq(path)
+        self.disabled_optimizers = disabled = disabled_optimizers(self.qdq, self.providers_requested[0])
         t0 = time.perf_counter()
         with self._watch_engine_build():
             try:
@@ -177,7 +179,7 @@ class OnnxRuntimeBackend(Backend):
         if device != "auto":
             raise ProviderError(f"device 'openvino' refused: {why}; use device='cpu'")
         log.warning("%s; running on the CPU provider", why)
-        self.disabled_optimizers = disabled_optimizers(_is_qdq(self.path), CPU)
+        self.disabled_optimizers = disabled_optimizers(self.qdq, CPU)
         self._session = ort.InferenceSession(str(self.path), so, providers=[CPU],
                                              disabled_optimizers=self.disabled_optimizers)
 
