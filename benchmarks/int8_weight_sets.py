@@ -22,8 +22,11 @@ prints and JSON-writes for each set:
   fully quantised and final, and whether the gate's target is met; where full quantisation misses it, also with
   8-bit weights alone (activations in FP32: what the weights spend of the target);
 * ms/frame of the FP32 and the final INT8 graph (``--runs`` interleaved runs, one process,
-  median), and of the torch model in eager mode on the same frame (``--torch``, default on),
-  with the kernels they ran on (:func:`omniunet_export.measure.host_kernels`);
+  median) on ONNX Runtime's CPU provider and, where OpenVINO is installed, on OpenVINO's CPU
+  plugin as the runtime's OpenVINO backend compiles them (``int8 openvino``; the INT8 graph's
+  label agreement there too: OpenVINO runs its own INT8 kernels), and of the torch model in
+  eager mode on the same frame (``--torch``, default on), with the kernels they ran on
+  (:func:`omniunet_export.measure.host_kernels`);
 * with ``--fp16`` (default on): the FP16 graph's agreement, against its gate's 99.5 %, and
   time, interleaved with the others;
 * the nodes accuracy control returned to FP32, by group;
@@ -56,9 +59,12 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def interleaved_ms(paths: dict[str, Path], frame, runs: int) -> dict[str, float]:
-    from omniunet_export.measure import latency_ms
+    """ms/frame of each graph on ONNX Runtime's CPU provider, and of the FP32 and INT8 graphs
+    on OpenVINO too where it is installed (``"int8 openvino"``), interleaved."""
+    from omniunet_export.measure import engines_here, latency_ms
 
-    return latency_ms(paths, frame, runs)
+    lat = latency_ms(paths, frame, runs, engines=engines_here())
+    return {k: v for k, v in lat.items() if not k.startswith("fp16 ")}
 
 
 def torch_ms(ckpt: Path, height: int, width: int, frame, runs: int) -> float:
@@ -135,7 +141,9 @@ def run_set(name: str, args, cfg, work: Path) -> dict[str, object]:
     from omniunet_export import precision, weights
     from omniunet_export.exporter import architecture_name, export_onnx
     from omniunet_export.int8 import Int8Options, search_int8
-    from omniunet_export.measure import host_kernels
+    from omniunet_export.measure import HeldOut, engines_here, host_kernels
+
+    from omniunet_edge.backends.openvino import openvino_version
 
     from omniunet_edge.memory import peak_rss_mb, reset_peak_rss
 
@@ -184,6 +192,11 @@ def run_set(name: str, args, cfg, work: Path) -> dict[str, object]:
         graphs["fp16"] = fp16
         fp16_row = {"agreement": {"mean": a16.mean, "worst": a16.worst}, "target": precision.MIN_AGREEMENT["fp16"],
                     "met": a16.mean >= precision.MIN_AGREEMENT["fp16"], "sha256": sha256_file(fp16)}
+    openvino_row = None
+    if report.met and "openvino" in engines_here():  # the same graph on OpenVINO's own INT8 kernels
+        ov = HeldOut(fp32, held).per_frame(int8, engine="openvino")
+        openvino_row = {"agreement": {"mean": float(np.mean(ov)), "worst": float(np.min(ov)), "per_frame": list(ov)},
+                        "met": float(np.mean(ov)) >= target, "version": openvino_version()}
     lat = interleaved_ms(graphs, held[0], args.runs)
     if args.torch:
         lat["torch eager"] = torch_ms(ckpt, args.height, args.width, held[0], args.runs)
@@ -202,6 +215,9 @@ def run_set(name: str, args, cfg, work: Path) -> dict[str, object]:
         "ms_per_frame": lat, "runs": args.runs,
         "int8_vs_fp32": lat["int8"] / lat["fp32"] if "int8" in lat else None,
         "int8_vs_torch": lat["int8"] / lat["torch eager"] if "int8" in lat and "torch eager" in lat else None,
+        "openvino": openvino_row,
+        "int8_openvino_vs_torch": lat["int8 openvino"] / lat["torch eager"]
+        if "int8 openvino" in lat and "torch eager" in lat else None,
         "kept_fp32": report.to_dict()["kept"], "kept": report.describe(report.kept_nodes),
         "kept_nodes": len(report.kept_nodes),
         "n_groups": len(report.groups), "n_nodes": sum(len(v) for v in report.groups.values()),
@@ -228,6 +244,10 @@ def line(r: dict) -> str:
             + (f" 8-bit weights alone {100 * r['agreement_weights_only']:.2f} %;" if r.get("agreement_weights_only") else "")
             + " ms/frame " + ", ".join(f"{k} {v:.1f}" for k, v in ms.items()) + ";"
             + (f" int8/torch {r['int8_vs_torch']:.3f};" if r.get("int8_vs_torch") else "")
+            + (f" on OpenVINO {100 * r['openvino']['agreement']['mean']:.2f} %"
+               f" (worst {100 * r['openvino']['agreement']['worst']:.2f} %) {'MET' if r['openvino']['met'] else 'REFUSED'};"
+               if r.get("openvino") else "")
+            + (f" int8 openvino/torch {r['int8_openvino_vs_torch']:.3f};" if r.get("int8_openvino_vs_torch") else "")
             + (f" fp16 {100 * r['fp16']['agreement']['mean']:.2f} % {r['fp16']['ms_per_frame']:.1f} ms;" if r.get("fp16") else "")
             + f" kept FP32 {len(r['kept_fp32'])}/{r['n_groups']} groups, {r['kept_nodes']}/{r['n_nodes']} nodes [{kept}];"
             f" export {r['export_s']['total']:.0f} s (fp32 {r['export_s']['fp32_export_and_verify']:.0f} s,"

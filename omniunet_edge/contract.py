@@ -48,6 +48,12 @@ OUTPUT_NAMES = (OUTPUT_LOGITS, OUTPUT_LABELS, OUTPUT_CONFIDENCE)
 PARITY_ATOL = 1e-3
 PARITY_RTOL = 1e-3
 PARITY_MIN_AGREEMENT = 0.999
+#: Minimum mean label agreement with the FP32 graph on held-out frames, by the precision of
+#: the graph judged: the export's gates (INT8 99 %, FP16 99.5 %), ``omniunet-check``'s verdict
+#: (FP32 against itself: the export's own verification, 99.9 %), and the gate of an engine
+#: that runs a graph at a reduced precision or with its own INT8 kernels against ONNX
+#: Runtime's CPU provider (``backends.parity``: the FP16 figure). The one owner of these.
+MIN_AGREEMENT = {"fp32": PARITY_MIN_AGREEMENT, "fp16": 0.995, "int8": 0.99}
 
 CHANNELS = ("R", "G", "B", "D", "T")
 #: The three sensors, in the order of the ``modalities`` input.
@@ -76,6 +82,9 @@ KEY_EXPORTER = "omniunet.exporter"
 KEY_OPSET = "omniunet.opset"
 KEY_PRECISION = "omniunet.precision"
 KEY_ARCHITECTURE = "omniunet.architecture"
+KEY_REFUSED_ENGINES = "omniunet.refused_engines"
+#: Engines the export can measure a lowered graph on and refuse (``ModelInfo.refused_engines``).
+ENGINES = ("onnxruntime", "openvino")
 PRECISIONS = ("fp32", "fp16", "int8")
 REQUIRED_KEYS = (
     KEY_CONTRACT,
@@ -243,6 +252,10 @@ class ModelInfo:
     precision: str = "fp32"
     #: Network hyper-parameters (embed_dim, depths, num_heads, window_size, mlp_ratio).
     architecture: Mapping[str, object] | None = None
+    #: Engines (:data:`ENGINES`) on which the export measured this graph below its precision's
+    #: gate (an INT8 graph runs each engine's own integer kernels): the runtime does not run
+    #: it on them.
+    refused_engines: tuple[str, ...] = ()
 
     @property
     def n_classes(self) -> int:
@@ -268,6 +281,8 @@ class ModelInfo:
             meta[KEY_EXPORTER] = self.exporter
         if self.opset is not None:
             meta[KEY_OPSET] = str(self.opset)
+        if self.refused_engines:
+            meta[KEY_REFUSED_ENGINES] = json.dumps(list(self.refused_engines))
         return meta
 
     @classmethod
@@ -310,6 +325,7 @@ class ModelInfo:
                 opset=int(meta[KEY_OPSET]) if KEY_OPSET in meta else None,
                 precision=meta.get(KEY_PRECISION, "fp32"),
                 architecture=json.loads(meta[KEY_ARCHITECTURE]) if KEY_ARCHITECTURE in meta else None,
+                refused_engines=tuple(str(e) for e in json.loads(meta.get(KEY_REFUSED_ENGINES, "[]"))),
             )
             if meta[KEY_UNTRAINED] not in ("true", "false"):
                 raise ValueError(f"{KEY_UNTRAINED} must be 'true' or 'false', got {meta[KEY_UNTRAINED]!r}")
@@ -350,4 +366,7 @@ class ModelInfo:
                              f" (the model's input width)")
         if self.precision not in PRECISIONS:
             raise ModelError(f"metadata precision must be one of {PRECISIONS}, got {self.precision!r}")
+        unknown = [e for e in self.refused_engines if e not in ENGINES]
+        if unknown:
+            raise ModelError(f"metadata {KEY_REFUSED_ENGINES} names unknown engines {unknown}; known: {list(ENGINES)}")
 

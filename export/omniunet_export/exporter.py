@@ -345,19 +345,27 @@ def _lower(path: Path, info: ModelInfo, precision: str, height: int, width: int,
             log.info("int8 gate: %.2f %% label agreement with FP32 on held-out frames, measured on %s; a first"
                      " check: run omniunet-check on the device against the FP32 export for the verdict",
                      100 * agreement.mean, agreement.int8.kernels)
-        stamp_lowered(low, path, info, precision)
+        refused = agreement.int8.refused_engines if agreement.int8 is not None else ()
+        if refused:
+            log.warning("int8 graph agrees with FP32 on %.2f %% of labels on OpenVINO (below %.2f %%): the file says"
+                        " so and the runtime will not run it on OpenVINO", 100 * agreement.int8.openvino.mean,
+                        100 * agreement.int8.target)
+        stamp_lowered(low, path, info, precision, refused_engines=refused)
     finally:
         low.unlink(missing_ok=True)
 
 
-def stamp_lowered(lowered: Path, out: Path, info: ModelInfo, precision: str) -> None:
+def stamp_lowered(lowered: Path, out: Path, info: ModelInfo, precision: str,
+                  refused_engines: tuple[str, ...] = ()) -> None:
     """Write the lowered graph at ``lowered`` to ``out`` with the FP32 export's metadata
-    ``info``, its precision set to ``precision`` (the lowering tools copy or drop it)."""
+    ``info``, its precision set to ``precision`` (the lowering tools copy or drop it) and the
+    engines its gate refused (``ModelInfo.refused_engines``)."""
     from dataclasses import replace
 
     proto = onnx.load(str(lowered))
     del proto.metadata_props[:]
-    onnx.helper.set_model_props(proto, replace(info, precision=precision).to_metadata())
+    onnx.helper.set_model_props(proto, replace(info, precision=precision,
+                                               refused_engines=tuple(refused_engines)).to_metadata())
     onnx.save(proto, str(out), save_as_external_data=False)
 
 

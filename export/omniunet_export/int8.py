@@ -44,7 +44,7 @@ from .int8_graph import (
     signed_activations,
     weights_only_graph,
 )
-from .measure import Frame, HeldOut, feeds, host_kernels, latency_ms
+from .measure import Frame, HeldOut, engines_here, feeds, host_kernels, latency_ms
 
 log = logging.getLogger(__name__)
 
@@ -130,6 +130,11 @@ class Int8Report:
     searched: bool = False
     max_reverted: int = 0
     latency_ms: dict[str, float] = field(default_factory=dict)
+    #: The written graph measured on OpenVINO's CPU plugin (its own INT8 kernels) on the same
+    #: held-out frames, where OpenVINO is installed and latency is measured; else None, with
+    #: :attr:`openvino_note` saying why.
+    openvino: Trial | None = None
+    openvino_note: str = ""
     calibration_peak_rss_mb: float = float("nan")
     timings_s: dict[str, float] = field(default_factory=dict)
 
@@ -162,10 +167,28 @@ class Int8Report:
         return self.labels.get(node, node).removeprefix(group).lstrip(".:") or node
 
     @property
+    def openvino_met(self) -> bool | None:
+        """Whether the graph meets the target on OpenVINO too (None: not measured there)."""
+        return None if self.openvino is None else self.openvino.mean >= self.target
+
+    @property
+    def refused_engines(self) -> tuple[str, ...]:
+        """Engines the written graph missed the target on (``ModelInfo.refused_engines``)."""
+        return ("openvino",) if self.openvino_met is False else ()
+
+    def best_ms(self, graph: str) -> float | None:
+        """The graph's ("fp32", "int8") lowest ms/frame over the engines measured (on OpenVINO
+        only where it meets the target there)."""
+        ms = [v for k, v in self.latency_ms.items() if k == graph or (
+            k.startswith(f"{graph} ") and (graph == "fp32" or self.openvino_met))]
+        return min(ms) if ms else None
+
+    @property
     def faster(self) -> bool | None:
-        """Whether the INT8 graph ran faster than FP32 here (None: not measured)."""
-        ms = self.latency_ms
-        return None if not {"fp32", "int8"} <= set(ms) else ms["int8"] < ms["fp32"]
+        """Whether the INT8 graph ran faster than FP32 here, each on its fastest engine
+        (None: not measured)."""
+        i8, f32 = self.best_ms("int8"), self.best_ms("fp32")
+        return None if i8 is None or f32 is None else i8 < f32
 
     def refusal(self) -> str:
         """The one-line reason the graph is refused."""
@@ -195,6 +218,11 @@ class Int8Report:
                      f" {len(g.fp32)} nodes); agreement {100 * f.mean:.2f} % -> {100 * g.mean:.2f} %")
         else:
             text += f"; fully quantised, agreement {100 * g.mean:.2f} %"
+        if self.openvino is not None:
+            text += (f"; on OpenVINO agreement {100 * self.openvino.mean:.2f} % (worst {100 * self.openvino.worst:.2f} %)"
+                     + ("" if self.openvino_met else ": BELOW the target, the runtime will not run it on OpenVINO"))
+        elif self.openvino_note:
+            text += f"; OpenVINO not measured: {self.openvino_note}"
         if self.latency_ms:
             text += "; ms/frame " + ", ".join(f"{k} {v:.1f}" for k, v in self.latency_ms.items())
         if self.faster is False:
@@ -214,6 +242,8 @@ class Int8Report:
             "n_nodes": sum(len(v) for v in self.groups.values()), "searched": self.searched,
             "max_reverted": self.max_reverted, "trials": [trial(t) for t in self.trials],
             "latency_ms": self.latency_ms, "faster_than_fp32": self.faster,
+            "openvino": trial(self.openvino), "openvino_met": self.openvino_met, "openvino_note": self.openvino_note,
+            "refused_engines": list(self.refused_engines),
             "calibration_peak_rss_mb": self.calibration_peak_rss_mb, "timings_s": self.timings_s,
         }
 
@@ -302,7 +332,17 @@ def search_int8(fp32_path: Path, out_path: Path, calibration: Sequence[Frame], h
         return report
     onnx.save(q, str(out_path))
     if opts.measure_latency:
-        report.latency_ms = latency_ms({"fp32": Path(fp32_path), "int8": Path(out_path)}, held.frames[0])
+        engines = engines_here()
+        if "openvino" in engines:
+            try:
+                report.openvino = Trial((), held.per_frame(Path(out_path), engine="openvino"))
+            except Exception as exc:  # OpenVINO's own exception types: its refusal is a figure here
+                report.openvino_note = " ".join(f"{type(exc).__name__}: {exc}".split())[:300]
+                engines = ("onnxruntime",)
+        else:
+            report.openvino_note = "OpenVINO is not installed"
+        report.latency_ms = latency_ms({"fp32": Path(fp32_path), "int8": Path(out_path)}, held.frames[0],
+                                       engines=engines)
     report.timings_s["total"] = time.perf_counter() - t0
     log.info("%s", report.summary())
     return report

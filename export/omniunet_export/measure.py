@@ -1,9 +1,11 @@
 """Measuring graphs on the export host: labels against the FP32 graph's, latency, node times.
 
-Every figure here comes from ONNX Runtime's CPU provider on the machine that runs it, so it is
-bound to that machine's INT8 kernels (:func:`host_kernels` names them: with or without VNNI,
-AMX, ARM dot product). The device's ``omniunet-check`` against the FP32 export is the verdict
-that counts; these are the export's first check.
+Every figure here comes from ONNX Runtime's CPU provider on the machine that runs it, and where
+OpenVINO is installed also from OpenVINO's CPU plugin (:class:`OpenVINOSession`: the runtime's
+OpenVINO backend, which ``device="auto"`` picks where it is faster, compiled with the same
+properties), so it is bound to that machine's INT8 kernels (:func:`host_kernels` names them:
+with or without VNNI, AMX, ARM dot product). The device's ``omniunet-check`` against the FP32
+export is the verdict that counts; these are the export's first check.
 """
 
 from __future__ import annotations
@@ -38,6 +40,38 @@ def session(model: Path | str | onnx.ModelProto):
     so.log_severity_level = 3
     source = model.SerializeToString() if isinstance(model, onnx.ModelProto) else str(model)
     return ort.InferenceSession(source, so, providers=[PROVIDER], disabled_optimizers=disabled_optimizers(is_qdq(model)))
+
+
+class OpenVINOSession:
+    """A graph file compiled by OpenVINO for its CPU as the runtime's OpenVINO backend compiles
+    it (:func:`omniunet_edge.backends.openvino.compile_properties`, f32, no model cache), with
+    the ``run(names, feeds)`` of an ONNX Runtime session."""
+
+    def __init__(self, path: Path | str) -> None:
+        import openvino as ov
+
+        from omniunet_edge.backends.openvino import compile_properties
+        from omniunet_edge.providers import OpenVINOConfig
+
+        self._compiled = ov.Core().compile_model(str(path), "CPU",
+                                                 compile_properties(OpenVINOConfig(model_cache=False)))
+        self._request = self._compiled.create_infer_request()
+        self._ports = {p.get_any_name(): p for p in self._compiled.outputs}
+
+    def run(self, names, feeds_: dict[str, np.ndarray]) -> list[np.ndarray]:
+        result = self._request.infer(feeds_)
+        return [result[self._ports[n]] for n in (names or self._ports)]
+
+
+#: The engines a graph can be measured on: name -> session factory.
+ENGINES = {"onnxruntime": lambda model: session(model), "openvino": OpenVINOSession}
+
+
+def engines_here() -> tuple[str, ...]:
+    """The engines this install can measure on: ONNX Runtime, and OpenVINO where installed."""
+    from omniunet_edge.backends.openvino import openvino_version
+
+    return ("onnxruntime", "openvino") if openvino_version() else ("onnxruntime",)
 
 
 def is_qdq(model: Path | str | onnx.ModelProto) -> bool:
@@ -75,9 +109,12 @@ class HeldOut:
         sess = session(reference)
         self.labels = [sess.run([contract.OUTPUT_LABELS], feeds(f))[0] for f in self.frames]
 
-    def per_frame(self, candidate: Path | onnx.ModelProto, which: Sequence[int] | None = None) -> tuple[float, ...]:
-        """Fraction of labels equal to FP32's, per held-out frame (``which``: those indices)."""
-        sess = session(candidate)
+    def per_frame(self, candidate: Path | onnx.ModelProto, which: Sequence[int] | None = None, *,
+                  engine: str = "onnxruntime") -> tuple[float, ...]:
+        """Fraction of labels equal to FP32's (on ONNX Runtime's CPU provider), per held-out
+        frame (``which``: those indices), of ``candidate`` run on ``engine`` (:data:`ENGINES`;
+        OpenVINO takes files only)."""
+        sess = ENGINES[engine](candidate)
         idx = range(len(self.frames)) if which is None else which
         return tuple(agreement(sess, self.frames[i], self.labels[i]) for i in idx)
 
@@ -87,9 +124,12 @@ def agreement(sess, frame: Frame, reference: np.ndarray) -> float:
     return float(np.mean(sess.run([contract.OUTPUT_LABELS], feeds(frame))[0] == reference))
 
 
-def latency_ms(paths: dict[str, Path], frame: Frame, runs: int = LATENCY_RUNS) -> dict[str, float]:
-    """Median ms a frame of each graph: one warm-up each, then ``runs`` rounds, interleaved."""
-    sessions = {k: session(p) for k, p in paths.items()}
+def latency_ms(paths: dict[str, Path], frame: Frame, runs: int = LATENCY_RUNS,
+               engines: Sequence[str] = ("onnxruntime",)) -> dict[str, float]:
+    """Median ms a frame of each graph on each engine: one warm-up each, then ``runs`` rounds,
+    interleaved. Keys: the graph's (``fp32``) on ONNX Runtime, ``"<graph> <engine>"``
+    (``fp32 openvino``) on another engine."""
+    sessions = {(k if e == "onnxruntime" else f"{k} {e}"): ENGINES[e](p) for e in engines for k, p in paths.items()}
     f = feeds(frame)
     times: dict[str, list[float]] = {k: [] for k in sessions}
     for s in sessions.values():

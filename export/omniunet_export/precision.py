@@ -36,8 +36,9 @@ __all__ = ["INT8_OPS", "MIN_AGREEMENT", "Agreement", "Int8Options", "Int8Report"
 
 log = logging.getLogger(__name__)
 
-#: Minimum label agreement with the FP32 graph on held-out frames (issue targets).
-MIN_AGREEMENT = {"int8": 0.99, "fp16": 0.995}
+#: Minimum label agreement with the FP32 graph on held-out frames of the precisions the export
+#: lowers to (the contract's :data:`omniunet_edge.contract.MIN_AGREEMENT`).
+MIN_AGREEMENT = {p: contract.MIN_AGREEMENT[p] for p in ("int8", "fp16")}
 #: Op types FP16 keeps in FP32.
 FP16_KEEP = ["LayerNormalization", "Softmax", "ReduceMax", "ReduceSum", "ArgMax", "Exp", "Reciprocal", "Div", "Cast",
              "Resize"]

@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 from .. import contract
 from ..checks import output_fault
 from ..contract import ModelInfo
-from ..errors import InputError, ModelError, OmniUnetError, one_line
+from ..errors import InputError, ModelError, OmniUnetError, ProviderError, one_line
 
 log = logging.getLogger(__name__)
 
@@ -95,6 +95,18 @@ class Backend:
         return {}
 
     # -- shared ----------------------------------------------------------------------------
+
+    def _check_engine_allowed(self, engine: str) -> None:
+        """Refuse a graph whose export measured it below its gate on ``engine``
+        (``ModelInfo.refused_engines``: an INT8 graph runs each engine's own kernels).
+
+        Raises:
+            ProviderError: the metadata names ``engine``.
+        """
+        if engine in self.info.refused_engines:
+            raise ProviderError(f"backend {self.name!r} refused: the export of {self.path.name} measured this graph"
+                                f" on {engine} below its {self.info.precision} gate (metadata"
+                                f" {contract.KEY_REFUSED_ENGINES}); use another backend")
 
     def _check_signature(self) -> None:
         expected = contract.io_signature(self.info.height, self.info.width, self.info.n_classes)

@@ -136,6 +136,7 @@ class OnnxRuntimeBackend(Backend):
             self.tensorrt_plan.after_build(time.perf_counter() - t0)
             meta = self.tensorrt_plan.metadata  # an EP-context model does not carry the contract
         self.info = ModelInfo.from_metadata(meta)
+        self._check_engine_allowed("onnxruntime")
         self._check_signature()
         self._use_binding = self._session.get_providers()[0] in (TENSORRT, CUDA)
         #: OpenVINO's agreement with the CPU provider, measured when the session runs on it.

@@ -12,8 +12,11 @@ contract metadata, the device, and the compile properties:
   (``OpenVINOConfig(precision="bf16")``), where the device offers it, and with its own gate:
   label agreement with ONNX Runtime's CPU provider of at least
   :data:`~.parity.REDUCED_MIN_AGREEMENT` (the FP16 export's). f32 must pass the contract's
-  parity rule (:func:`.parity.parity`). Either is checked before use; a backend that fails
-  is refused (``device="auto"`` then keeps ONNX Runtime).
+  parity rule (:func:`.parity.parity`), except on an INT8 (QDQ) graph, whose integer kernels
+  are OpenVINO's own: that one has the reduced precisions' gate. Either is checked before
+  use; a backend that fails is refused (``device="auto"`` then keeps ONNX Runtime). An INT8
+  graph does not compile at bf16 on OpenVINO 2026.5 ("No suitable implementations", measured
+  on the NNCF graph at 720x900): a typed refusal, and ``device="auto"`` asks for f32.
 - ``PERFORMANCE_HINT=LATENCY`` and ``INFERENCE_NUM_THREADS`` (default the physical cores):
   one frame at a time, as the rover runs.
 - ``CACHE_DIR``: OpenVINO caches the compiled model under :func:`cache.openvino_dir`, one
@@ -44,6 +47,7 @@ from ..checks import MAX_THREADS, check_count, check_flag, check_instance
 from ..contract import ModelInfo
 from ..engines import read_metadata
 from ..errors import ModelError, OmniUnetError, ProviderError, one_line
+from ..onnxfile import is_qdq
 from ..providers import OPENVINO_PRECISIONS, OpenVINOConfig, physical_cores
 from .base import Backend, check_device, checked_path
 from .parity import Parity, parity
@@ -89,13 +93,20 @@ def openvino_plan(path: Path, cfg: OpenVINOConfig, *, threads: int | None = None
                             f" got {cfg.precision!r}")
     metadata = read_metadata(path)
     ModelInfo.from_metadata(metadata)  # a foreign file is refused before any compile
+    # flush_denormals is not passed on: see the module docstring (it would flip the caller's
+    # own thread to FTZ/DAZ).
+    return OpenVINOPlan(path, cfg.device_type, compile_properties(cfg, threads), cfg.precision, dict(metadata))
+
+
+def compile_properties(cfg: OpenVINOConfig, threads: int | None = None) -> dict[str, str]:
+    """The compile properties of :class:`OpenVINOPlan` (the module docstring says why each),
+    for any graph: also the export's, which times its graphs on OpenVINO as the runtime runs
+    them (``omniunet_export.measure``)."""
     props = {"PERFORMANCE_HINT": "LATENCY", "INFERENCE_NUM_THREADS": str(threads or physical_cores()),
              "INFERENCE_PRECISION_HINT": cfg.precision}
     if cfg.model_cache:
         props["CACHE_DIR"] = str((cfg.cache_dir or openvino_dir()) / f"compiled-{cfg.precision}")
-    # flush_denormals is not passed on: see the module docstring (it would flip the caller's
-    # own thread to FTZ/DAZ).
-    return OpenVINOPlan(path, cfg.device_type, props, cfg.precision, dict(metadata))
+    return props
 
 
 def openvino_version() -> str | None:
@@ -179,6 +190,7 @@ class OpenVINOBackend(Backend):
         self.plan = openvino_plan(self.path, openvino or OpenVINOConfig(), threads=threads,
                                   flush_denormals=self.flush_denormals)
         self.info = ModelInfo.from_metadata(self.plan.metadata)
+        self._check_engine_allowed("openvino")  # before the compile
         self._compiled, self.compile_s = compile_model(self.plan)
         self._check_signature()
         self._request = self._compiled.create_infer_request()
@@ -197,8 +209,9 @@ class OpenVINOBackend(Backend):
         try:
             ref = reference or OnnxRuntimeBackend(self.path, "cpu", threads=int(self.plan.properties[
                 "INFERENCE_NUM_THREADS"]), flush_denormals=self.flush_denormals)
-            result = parity(self, ref, reduced=self.plan.precision != "f32")
-        except OmniUnetError as exc:
+            qdq = ref.qdq if isinstance(ref, OnnxRuntimeBackend) else is_qdq(self.path)
+            result = parity(self, ref, reduced=self.plan.precision != "f32" or qdq)
+        except (OmniUnetError, OSError, ValueError) as exc:
             raise ModelError(one_line(f"model {self.path.name}: the OpenVINO parity run failed: {exc}")) from None
         if not result.passed:
             raise ProviderError(f"backend 'openvino' ({self.plan.precision}) refused: OpenVINO's results on"

@@ -6,8 +6,12 @@ reduced architecture with the fixture's rule weights it moved logits by 0.4 and 
 (from one compile to the next, too), where it matched the 720x900 exports to 100 %. So such a
 backend must agree with the CPU provider on a seeded frame before it is used: at f32 by the
 contract's parity rule (logits within ``PARITY_ATOL + PARITY_RTOL * |logit|``, labels
-``PARITY_MIN_AGREEMENT``); at a reduced precision (bf16, f16) by label agreement alone,
-:data:`REDUCED_MIN_AGREEMENT`, the FP16 export's gate. Used by ONNX Runtime's OpenVINO
+``PARITY_MIN_AGREEMENT``); at a reduced precision (bf16, f16), and on an INT8 (QDQ) graph at
+any precision, by label agreement alone, :data:`REDUCED_MIN_AGREEMENT`, the FP16 export's
+gate. An INT8 graph is the reduced case because each engine runs its own integer kernels
+(OpenVINO's rounding of the requantisation is not ONNX Runtime's): on the 720x900 NNCF graph
+of a trained checkpoint OpenVINO's logits moved by 0.05 and 99.87 % of labels were equal on
+the seeded frame, 99.98 % on held-out terrain frames. Used by ONNX Runtime's OpenVINO
 provider (:mod:`.onnxrt`), the OpenVINO backend (:mod:`.openvino`) and ``device="auto"``.
 """
 
@@ -20,9 +24,9 @@ import numpy as np
 from .. import contract
 from .base import Backend, seeded_feeds
 
-#: Label agreement a reduced-precision backend (OpenVINO bf16/f16) needs with ONNX Runtime's
-#: CPU provider: the FP16 export's gate (``check.verdict.MIN_AGREEMENT["fp16"]``, 99.5 %).
-REDUCED_MIN_AGREEMENT = 0.995
+#: Label agreement a reduced-precision backend (OpenVINO bf16/f16, or any engine on an INT8
+#: graph) needs with ONNX Runtime's CPU provider: the FP16 export's gate (99.5 %).
+REDUCED_MIN_AGREEMENT = contract.MIN_AGREEMENT["fp16"]
 #: The seeds of the frames the parity run feeds both backends (:func:`base.seeded_feeds`).
 PARITY_SEEDS = (0,)
 
@@ -35,7 +39,7 @@ class Parity:
     max_abs_logit_diff: float
     label_agreement: float
     logits_within: bool
-    gate: str  # "parity" (f32) or "agreement" (reduced precision)
+    gate: str  # "parity" (f32) or "agreement" (reduced precision, INT8 graph)
 
     @property
     def passed(self) -> bool:
@@ -46,7 +50,8 @@ class Parity:
     def rule(self) -> str:
         """The gate, in words, for a refusal."""
         if self.gate == "agreement":
-            return f">= {100 * REDUCED_MIN_AGREEMENT:g} % of labels equal (a reduced precision's gate)"
+            return (f">= {100 * REDUCED_MIN_AGREEMENT:g} % of labels equal (the gate of a reduced precision"
+                    " or of an INT8 graph)")
         return (f"|dlogit| <= {contract.PARITY_ATOL:g} + {contract.PARITY_RTOL:g}*|logit| and"
                 f" >= {100 * contract.PARITY_MIN_AGREEMENT:g} %")
 

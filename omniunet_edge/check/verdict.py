@@ -36,12 +36,12 @@ from __future__ import annotations
 import json
 from dataclasses import asdict, dataclass, field
 
+from .. import contract
 from .compare import FrameFigures
 
-#: Minimum mean label agreement with the FP32 graph, by precision: the export gate's
-#: thresholds (export/omniunet_export/precision.py MIN_AGREEMENT, 99 % INT8, 99.5 % FP16),
-#: and 99.9 % for an FP32 graph against itself (the export's own verification).
-MIN_AGREEMENT = {"fp32": 0.999, "fp16": 0.995, "int8": 0.99}
+#: Minimum mean label agreement with the FP32 graph, by precision (the contract's, shared with
+#: the export's gates).
+MIN_AGREEMENT = contract.MIN_AGREEMENT
 FIT, NOT_FIT, NOT_VERIFIED = "fit to fly", "not fit", "not verified"
 #: The CLI's exit code per verdict (2 is argparse's, for bad arguments).
 EXIT_CODES = {FIT: 0, NOT_FIT: 1, NOT_VERIFIED: 3}

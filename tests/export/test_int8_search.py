@@ -9,6 +9,8 @@ choose the weight range (fake feature dicts for the hosts this one is not)."""
 
 from __future__ import annotations
 
+import importlib.util
+
 import numpy as np
 import onnx
 import pytest
@@ -71,7 +73,7 @@ def int8_weights(path) -> list[np.ndarray]:
 
 def test_the_graph_written_is_the_one_reported(met, outlier_onnx, frames):
     from omniunet_export.int8_graph import quantised_nodes
-    from omniunet_export.measure import host_kernels
+    from omniunet_export.measure import engines_here, host_kernels
     from omniunet_export.precision import label_agreement
 
     r, out = met
@@ -87,11 +89,21 @@ def test_the_graph_written_is_the_one_reported(met, outlier_onnx, frames):
     assert not quantised_nodes(graph) & set(head_and_logits_nodes(onnx.load(str(outlier_onnx))))
     # It names what it was measured on, and says where INT8 is the slower graph.
     assert r.kernels == host_kernels(VNNI) and r.kernels in r.summary() and "full 8-bit weights" in r.weight_range
-    assert set(r.latency_ms) == {"fp32", "int8"}
-    assert r.faster == (r.latency_ms["int8"] < r.latency_ms["fp32"])
+    # Timed on every engine here (OpenVINO where installed); faster means each on its fastest.
+    on_openvino = "openvino" in engines_here()
+    assert set(r.latency_ms) == {"fp32", "int8"} | ({"fp32 openvino", "int8 openvino"} if on_openvino else set())
+    assert r.faster == (min(v for k, v in r.latency_ms.items() if k.startswith("int8"))
+                        < min(v for k, v in r.latency_ms.items() if k.startswith("fp32")))
     assert ("SLOWER than FP32" in r.summary()) == (not r.faster)
+    # The same graph on OpenVINO's own INT8 kernels, on the same held-out frames.
+    if on_openvino:
+        assert len(r.openvino.per_frame) == len(frames[1]) and all(0 <= a <= 1 for a in r.openvino.per_frame)
+        assert r.openvino_met is True and r.refused_engines == () and "on OpenVINO agreement" in r.summary()
+    else:
+        assert r.openvino is None and r.openvino_note == "OpenVINO is not installed" and r.refused_engines == ()
     d = r.to_dict()
     assert d["final"]["per_frame"] == list(r.final.per_frame) and d["met"] and d["faster_than_fp32"] == r.faster
+    assert d["refused_engines"] == [] and d["openvino_met"] == r.openvino_met
 
 
 def test_the_runtime_runs_the_int8_graph_as_the_gate_measured_it(met, outlier_onnx, frames):
@@ -124,6 +136,67 @@ def test_the_runtime_runs_the_int8_graph_as_the_gate_measured_it(met, outlier_on
                      for (image, mods), ref in zip(held.frames, held.labels))
         assert ours == r.final.per_frame
     assert ModelSession(outlier_onnx, device="cpu").disabled_optimizers == []
+
+
+def test_an_engine_below_the_target_is_refused_and_not_counted():
+    """The report's rule, on figures: OpenVINO's INT8 below the target is not its best time,
+    is named in the summary, and becomes the file's refused engine."""
+    from omniunet_export.int8 import Int8Report, Trial
+
+    r = Int8Report(target=0.99, final=Trial((), (0.995, 0.993)), full=Trial((), (0.995, 0.993)),
+                   openvino=Trial((), (0.985, 0.97)),
+                   latency_ms={"fp32": 100.0, "int8": 120.0, "fp32 openvino": 90.0, "int8 openvino": 50.0})
+    assert r.openvino_met is False and r.refused_engines == ("openvino",)
+    assert r.best_ms("int8") == 120.0 and r.best_ms("fp32") == 90.0 and r.faster is False
+    assert "BELOW the target, the runtime will not run it on OpenVINO" in r.summary()
+    assert "SLOWER than FP32" in r.summary()
+    r.openvino = Trial((), (0.995, 0.991))
+    assert r.openvino_met is True and r.refused_engines == () and r.best_ms("int8") == 50.0 and r.faster is True
+    r.openvino, r.openvino_note = None, "RuntimeError: No suitable implementations."
+    assert r.openvino_met is None and r.refused_engines == () and r.best_ms("int8") == 120.0
+    assert "OpenVINO not measured: RuntimeError: No suitable implementations." in r.summary()
+
+
+@pytest.mark.skipif(importlib.util.find_spec("openvino") is None, reason="OpenVINO is not installed")
+def test_openvino_runs_the_int8_graph_behind_the_int8_gate(met, outlier_onnx, tmp_path, monkeypatch):
+    """The runtime's OpenVINO backend on the INT8 file: its own integer kernels, so the label
+    gate (not the f32 logits rule) against ONNX Runtime's CPU run of the same file; and never
+    where the export's gate refused OpenVINO (before any compile), whatever device="auto"
+    would measure."""
+    from omniunet_edge.backends import choice
+    from omniunet_edge.backends.onnxrt import OnnxRuntimeBackend
+    from omniunet_edge.backends.openvino import OpenVINOBackend
+    from omniunet_edge.backends.parity import REDUCED_MIN_AGREEMENT
+    from omniunet_edge.contract import ModelInfo
+    from omniunet_edge.engines import read_metadata
+    from omniunet_edge.errors import ProviderError
+    from omniunet_edge.providers import OpenVINOConfig
+    from omniunet_edge.segmenter import Segmenter
+    from omniunet_export.exporter import stamp_lowered
+
+    monkeypatch.setenv("OMNIUNET_CACHE", str(tmp_path / "cache"))
+    r, out = met
+    info = ModelInfo.from_metadata(read_metadata(outlier_onnx))
+    plain, refused = tmp_path / "int8.onnx", tmp_path / "int8_refused.onnx"
+    stamp_lowered(out, plain, info, "int8")
+    stamp_lowered(out, refused, info, "int8", refused_engines=("openvino",))
+    cfg = OpenVINOConfig(model_cache=False)
+    try:
+        b = OpenVINOBackend(plain, openvino=cfg)
+    except ProviderError as exc:  # this host's OpenVINO INT8 kernels may differ by more
+        assert "(the gate of a reduced precision or of an INT8 graph)" in str(exc)
+    else:
+        assert b.precision == "f32" and b.parity.gate == "agreement"
+        assert b.parity.label_agreement >= REDUCED_MIN_AGREEMENT and b.parity.passed
+    with pytest.raises(ProviderError) as err:
+        OpenVINOBackend(refused, openvino=cfg)
+    assert str(err.value) == (f"backend 'openvino' refused: the export of {refused.name} measured this graph on"
+                              " openvino below its int8 gate (metadata omniunet.refused_engines); use another backend")
+    assert OnnxRuntimeBackend(refused, "cpu").info.refused_engines == ("openvino",)
+    monkeypatch.setattr(choice, "measure", lambda *a, **k: pytest.fail("measured a refused engine"))
+    seg = Segmenter(refused, device="auto")
+    assert type(seg.session) is OnnxRuntimeBackend and seg.session.selection["chosen"] == "onnxruntime"
+    assert "measured this graph on openvino below its int8 gate" in seg.session.selection["reason"]
 
 
 def test_refusal_writes_nothing_and_says_why_in_one_line(outlier_onnx, frames, tmp_path):

@@ -131,4 +131,4 @@ def test_int8_that_meets_its_target_is_not_searched(tmp_path, small_onnx):
     r = a.int8
     assert r.searched and r.met and r.kept_nodes == () and r.trials == [r.full]
     assert a.per_frame == r.final.per_frame == r.full.per_frame
-    assert "fully quantised" in r.summary() and set(r.latency_ms) == {"fp32", "int8"}
+    assert "fully quantised" in r.summary() and {"fp32", "int8"} <= set(r.latency_ms)

@@ -214,7 +214,7 @@ def test_a_reduced_precision_is_explicit_and_gated(untrained_onnx, cache, precis
             assert msg.startswith(f"OpenVINO precision {precision} refused: the CPU device here does not offer it")
         else:
             assert msg.startswith(f"backend 'openvino' ({precision}) refused: OpenVINO's results on")
-            assert "it needs >= 99.5 % of labels equal (a reduced precision's gate)" in msg
+            assert "it needs >= 99.5 % of labels equal (the gate of a reduced precision or of an INT8 graph)" in msg
         return
     assert b.parity.gate == "agreement" and b.parity.label_agreement >= REDUCED_MIN_AGREEMENT
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 
@@ -74,6 +75,27 @@ def test_logits_shape_rounds_up():
 def test_metadata_round_trip():
     info = _info(untrained=True, checkpoint_sha256="ab" * 32, exporter="x", opset=20)
     assert ModelInfo.from_metadata(info.to_metadata()) == info
+
+
+def test_refused_engines_round_trip_and_are_checked():
+    """The engines an export's gate refused travel in the file; only known ones, as a list."""
+    info = _info(precision="int8", refused_engines=("openvino",))
+    meta = info.to_metadata()
+    assert meta[contract.KEY_REFUSED_ENGINES] == '["openvino"]' and ModelInfo.from_metadata(meta) == info
+    assert contract.KEY_REFUSED_ENGINES not in _info().to_metadata()  # none refused: no key, as before
+    assert ModelInfo.from_metadata(_info().to_metadata()).refused_engines == ()
+    for bad, what in (('["tensorrt"]', "names unknown engines ['tensorrt']"), ('"openvino"', "unknown engines"),
+                      ("5", "malformed OmniUnet metadata: TypeError"), ("[", "malformed OmniUnet metadata")):
+        with pytest.raises(ModelError, match=re.escape(what)):
+            ModelInfo.from_metadata(_info().to_metadata() | {contract.KEY_REFUSED_ENGINES: bad})
+
+
+def test_one_owner_of_the_agreement_targets():
+    from omniunet_edge.backends.parity import REDUCED_MIN_AGREEMENT
+    from omniunet_edge.check.verdict import MIN_AGREEMENT
+
+    assert MIN_AGREEMENT is contract.MIN_AGREEMENT and REDUCED_MIN_AGREEMENT == contract.MIN_AGREEMENT["fp16"]
+    assert contract.MIN_AGREEMENT == {"fp32": contract.PARITY_MIN_AGREEMENT, "fp16": 0.995, "int8": 0.99}
 
 
 def test_missing_metadata_is_not_an_omniunet():
