@@ -176,7 +176,8 @@ def render_int8(rows: list[tuple[str, dict]]) -> str:
     it ran on, what stayed FP32, cost."""
     head = ("| record | host | kernels | weights | size | method | agreement full | 8-bit weights alone"
             " | agreement final (worst) | gate | FP32 ms | INT8 ms | torch ms | INT8/FP32 | INT8/torch"
-            " | nodes kept FP32 | extended ops | export s | peak RSS MB | FP16 agreement | FP16 ms |")
+            " | nodes kept FP32 | extended ops | export s | peak RSS MB | FP16 agreement | FP16 ms"
+            " | INT8 on OpenVINO: agreement (worst), ms, /torch |")
     lines = [head, "|---" * (head.count("|") - 1) + "|"]
     for name, r in rows:
         ms, a, f, h = r["ms_per_frame"], r["agreement"], r["agreement_full"], r.get("fp16")
@@ -195,8 +196,23 @@ def render_int8(rows: list[tuple[str, dict]]) -> str:
             f" | {r['peak_rss_mb']['int8']:.0f}"
             + (" | - | - |" if not h else f" | {100 * h['agreement']['mean']:.2f} % ({'met' if h['met'] else 'refused'})"
                                         f" | {h['ms_per_frame']:.0f} |")
+            + f" {_openvino(r)} |"
         )
     return "\n".join(lines)
+
+
+def _openvino(r: dict) -> str:
+    """The INT8 graph on OpenVINO (rows from issue 20 on, where OpenVINO was installed)."""
+    ov, ms = r.get("openvino"), r["ms_per_frame"]
+    if not ov:
+        return "-"
+    a = ov["agreement"]
+    text = f"{100 * a['mean']:.2f} % ({100 * a['worst']:.2f} %, {'met' if ov['met'] else 'refused'})"
+    if "int8 openvino" in ms:
+        text += f", {ms['int8 openvino']:.0f} ms"
+        if "torch eager" in ms:
+            text += f", {ms['int8 openvino'] / ms['torch eager']:.3f}"
+    return text
 
 
 def render_weight_set_runs(records: list[tuple[str, BenchRecord]], rows: list[tuple[str, dict]]) -> str:

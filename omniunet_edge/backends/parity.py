@@ -11,7 +11,8 @@ any precision, by label agreement alone, :data:`REDUCED_MIN_AGREEMENT`, the FP16
 gate. An INT8 graph is the reduced case because each engine runs its own integer kernels
 (OpenVINO's rounding of the requantisation is not ONNX Runtime's): on the 720x900 NNCF graph
 of a trained checkpoint OpenVINO's logits moved by 0.05 and 99.87 % of labels were equal on
-the seeded frame, 99.98 % on held-out terrain frames. Used by ONNX Runtime's OpenVINO
+the seeded frame, while on four held-out terrain frames it agreed with the FP32 graph as
+often as ONNX Runtime's INT8 run did (99.94 %). Used by ONNX Runtime's OpenVINO
 provider (:mod:`.onnxrt`), the OpenVINO backend (:mod:`.openvino`) and ``device="auto"``.
 """
 

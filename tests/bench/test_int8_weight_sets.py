@@ -35,7 +35,7 @@ def test_rows_and_kept_graphs(run):
 
     rows, keep, _ = run
     (r,) = rows
-    from omniunet_export.measure import host_kernels
+    from omniunet_export.measure import engines_here, host_kernels
     from omniunet_export.precision import gate_frames, label_agreement
 
     assert r["set"] == "outlier" and r["architecture"] == "small" and r["size"] == [72, 104]
@@ -52,7 +52,15 @@ def test_rows_and_kept_graphs(run):
     assert (keep / "outlier.pt").is_file()
     assert r["fp16"]["met"] and r["fp16"]["agreement"]["mean"] >= r["fp16"]["target"] == 0.995
     ms = r["ms_per_frame"]
-    assert set(ms) == {"fp32", "int8", "torch eager"} and r["fp16"]["ms_per_frame"] > 0
+    on_openvino = "openvino" in engines_here()  # the FP32 and INT8 graphs on OpenVINO too
+    assert set(ms) == {"fp32", "int8", "torch eager"} | ({"fp32 openvino", "int8 openvino"} if on_openvino else set())
+    assert r["fp16"]["ms_per_frame"] > 0
+    if on_openvino:
+        ov = r["openvino"]
+        assert len(ov["agreement"]["per_frame"]) == len(held) and ov["met"] == (ov["agreement"]["mean"] >= r["target"])
+        assert r["int8_openvino_vs_torch"] == ms["int8 openvino"] / ms["torch eager"]
+    else:
+        assert r["openvino"] is None and r["int8_openvino_vs_torch"] is None
     assert r["int8_vs_torch"] == ms["int8"] / ms["torch eager"] and r["int8_vs_fp32"] == ms["int8"] / ms["fp32"]
 
 
@@ -113,3 +121,21 @@ def test_bad_checkpoint_arguments(spec, message, capsys):
     with pytest.raises(SystemExit) as exc:
         _script().main(["--small", "--checkpoint", spec])
     assert exc.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_op_profile_splits_the_int8_graph_by_op_type(run, tmp_path, capsys):
+    """``benchmarks/op_profile.py`` on the kept graphs: the INT8 graph opened as the runtime
+    opens it runs integer MatMuls and dequantises, the FP32 one neither; the JSON is what it
+    printed."""
+    _, keep, _ = run
+    prof = load("op_profile")
+    fp32, int8 = keep / "outlier_fp32.onnx", keep / "outlier_int8.onnx"
+    out = tmp_path / "ops.json"
+    assert prof.main([str(fp32), str(int8), "--runs", "2", "--json", str(out)]) == 0
+    ops = json.loads(out.read_text())
+    q, f = ops[str(int8)], ops[str(fp32)]
+    assert {"MatMulIntegerToFloat", "DequantizeLinear"} <= set(q) and not {"MatMulIntegerToFloat", "DequantizeLinear"} & set(f)
+    assert "Gemm" not in q  # the session rule: no MatMulAddFusion on a QDQ graph
+    assert all(ms >= 0 and nodes >= 1 for ms, nodes in (*q.values(), *f.values()))
+    text = capsys.readouterr().out
+    assert text.startswith(f"{fp32.name}: ") and f"\n{int8.name}: " in text and "MatMulIntegerToFloat" in text

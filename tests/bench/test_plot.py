@@ -31,9 +31,9 @@ def row(name: str, met: bool, host: str = XEON, sha_int8: str = "i" * 64, sha_fp
 
 def test_points_of_a_peer_record_and_weight_set_rows():
     records = [(p.name, BenchRecord.from_json(p.read_text())) for p in sorted(RESULTS.glob("*.json"))]
-    peer_rec = [(n, r) for n, r in records if r.peers]
+    peer_rec = [(n, r) for n, r in records if r.peers and r.model.precision == "fp32"]
     assert peer_rec, "the recorded peer run"
-    name, rec = peer_rec[-1]  # the newest: an older record of the same file is not drawn
+    name, rec = peer_rec[-1]  # the newest FP32 one: an older record of the same file is not drawn
     host = rec.host.cpu_model
     rows = [("a.json", row("timm", met=False, host=host)), ("b.json", row("timm", met=True, host="AMD EPYC"))]
     drawn, points, target = plot.collect(records, rows, host=host)
@@ -113,8 +113,12 @@ def test_int8_table_rows(tmp_path):
     assert len(lines) == 4
     assert lines[2] == (f"| x.json | {XEON} | - | timm (published) | 720x900 | percentile | 90.57 % | 95.00 % | 96.85 %"
                         " (96.80 %) | refused (99 %) | 1200 | 900 | - | 0.750 | - | 85/175 | - | 337 | 7514"
-                        " | 99.81 % (met) | 700 |")
+                        " | 99.81 % (met) | 700 | - |")
     assert "| met (99 %) |" in lines[3] and "99.21 %" in lines[3]
+    ov = {**row("outlier", met=True), "openvino": {"agreement": {"mean": 0.9994, "worst": 0.9981}, "met": True}}
+    ov["ms_per_frame"] = {**ov["ms_per_frame"], "int8 openvino": 450.0, "torch eager": 1000.0}
+    assert table._openvino(ov) == "99.94 % (99.81 %, met), 450 ms, 0.450"
+    assert table._openvino({**ov, "openvino": None}) == "-"
 
 
 def test_int8_table_extended_cell():
