@@ -160,23 +160,28 @@ class OnnxRuntimeBackend(Backend):
 
     def _check_openvino_parity(self, device: str, so) -> None:
         """The OpenVINO provider must agree with the CPU provider on a seeded frame
-        (:func:`.parity.parity`, the contract's parity rule) before it is used; an explicit
-        device refuses otherwise, ``auto`` falls back to the CPU provider and says so."""
+        (:func:`.parity.parity`: the contract's parity rule; on an INT8 graph, whose integer
+        kernels are OpenVINO's, the label gate) and must not be an engine the export refused
+        (``ModelInfo.refused_engines``) before it is used; an explicit device refuses
+        otherwise, ``auto`` falls back to the CPU provider and says so."""
         import onnxruntime as ort
 
-        try:
-            ref = OnnxRuntimeBackend(self.path, "cpu", threads=self.threads, flush_denormals=self.flush_denormals)
-            result = parity(self, ref)
-        except OmniUnetError as exc:
-            raise ModelError(one_line(f"model {self.path.name}: the OpenVINO parity run failed: {exc}")) from None
-        del ref
-        self.openvino_parity = {"max_abs_logit_diff": result.max_abs_logit_diff,
-                                "label_agreement": result.label_agreement}
-        if result.passed:
-            log.info("OpenVINO agrees with the CPU provider on %s: %s", self.path.name, result.figures())
-            return
-        why = (f"OpenVINO's results on {self.path.name} differ from ONNX Runtime CPU's on a seeded frame"
-               f" ({result.figures()}; parity needs {result.rule()})")
+        if "openvino" in self.info.refused_engines:
+            why = f"the export of {self.path.name} measured this graph on openvino below its {self.info.precision} gate"
+        else:
+            try:
+                ref = OnnxRuntimeBackend(self.path, "cpu", threads=self.threads, flush_denormals=self.flush_denormals)
+                result = parity(self, ref, reduced=self.qdq)
+            except OmniUnetError as exc:
+                raise ModelError(one_line(f"model {self.path.name}: the OpenVINO parity run failed: {exc}")) from None
+            del ref
+            self.openvino_parity = {"max_abs_logit_diff": result.max_abs_logit_diff,
+                                    "label_agreement": result.label_agreement}
+            if result.passed:
+                log.info("OpenVINO agrees with the CPU provider on %s: %s", self.path.name, result.figures())
+                return
+            why = (f"OpenVINO's results on {self.path.name} differ from ONNX Runtime CPU's on a seeded frame"
+                   f" ({result.figures()}; parity needs {result.rule()})")
         if device != "auto":
             raise ProviderError(f"device 'openvino' refused: {why}; use device='cpu'")
         log.warning("%s; running on the CPU provider", why)

@@ -208,6 +208,33 @@ def test_openvino_parity_check_refuses_another_network(small_onnx, small_config,
     assert np.array_equal(labels, ref)  # the model's own network again, not the other one
 
 
+def test_openvino_provider_never_runs_a_graph_the_export_refused_there(small_onnx, tmp_path, caplog):
+    """``omniunet.refused_engines: ["openvino"]`` (an INT8 graph below its gate on OpenVINO):
+    ONNX Runtime's OpenVINO provider is refused before any parity run, explicit device or
+    auto (then the CPU provider runs it, and says why)."""
+    import onnx
+    import onnxruntime as ort
+
+    from omniunet_edge import contract
+    from omniunet_edge.session import ModelSession
+
+    m = onnx.load(str(small_onnx))
+    meta = {p.key: p.value for p in m.metadata_props}
+    onnx.helper.set_model_props(m, {**meta, contract.KEY_REFUSED_ENGINES: '["openvino"]'})
+    refused = tmp_path / "refused.onnx"
+    onnx.save(m, str(refused))
+    s = ModelSession(refused, "cpu")
+    assert s.info.refused_engines == ("openvino",)
+    so = ort.SessionOptions()
+    with pytest.raises(ProviderError) as err:
+        s._check_openvino_parity("openvino", so)
+    assert str(err.value) == (f"device 'openvino' refused: the export of {refused.name} measured this graph on openvino"
+                              " below its fp32 gate; use device='cpu'")
+    assert s.openvino_parity is None  # no parity run was made
+    s._check_openvino_parity("auto", so)
+    assert "running on the CPU provider" in caplog.text and s.providers == ["CPUExecutionProvider"]
+
+
 _DENORMAL_PROBE = """
 import sys, numpy as np
 from omniunet_edge.segmenter import Segmenter
