@@ -34,6 +34,17 @@ def manifest() -> dict:
     return json.loads((REFERENCE / "state_dict_manifest.json").read_text())
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _session_cache(tmp_path_factory):
+    """No test writes the user's cache: compiled OpenVINO models, ``device="auto"``'s choice
+    records and default models go to a folder of this run (``OMNIUNET_CACHE``); a test that
+    needs its own sets its own."""
+    mp = pytest.MonkeyPatch()
+    mp.setenv("OMNIUNET_CACHE", str(tmp_path_factory.mktemp("omniunet-cache")))
+    yield
+    mp.undo()
+
+
 @pytest.fixture(scope="session")
 def torch():
     torch = pytest.importorskip("torch")

@@ -44,17 +44,14 @@ def session(model: Path | str | onnx.ModelProto):
 
 class OpenVINOSession:
     """A graph file compiled by OpenVINO for its CPU as the runtime's OpenVINO backend compiles
-    it (:func:`omniunet_edge.backends.openvino.compile_properties`, f32, no model cache), with
-    the ``run(names, feeds)`` of an ONNX Runtime session."""
+    it (:func:`omniunet_edge.backends.openvino.compile_properties`, f32, no model cache, on the
+    process's one ``Core``), with the ``run(names, feeds)`` of an ONNX Runtime session."""
 
     def __init__(self, path: Path | str) -> None:
-        import openvino as ov
-
-        from omniunet_edge.backends.openvino import compile_properties
+        from omniunet_edge.backends.openvino import compile_properties, core
         from omniunet_edge.providers import OpenVINOConfig
 
-        self._compiled = ov.Core().compile_model(str(path), "CPU",
-                                                 compile_properties(OpenVINOConfig(model_cache=False)))
+        self._compiled = core().compile_model(str(path), "CPU", compile_properties(OpenVINOConfig(model_cache=False)))
         self._request = self._compiled.create_infer_request()
         self._ports = {p.get_any_name(): p for p in self._compiled.outputs}
 

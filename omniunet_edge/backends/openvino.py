@@ -118,19 +118,43 @@ def openvino_version() -> str | None:
     return str(ov.__version__)
 
 
+_CORE = None
+_CORE_LOCK = threading.Lock()
+
+
+def core():
+    """The process's one ``openvino.Core``, made on first use and kept until the process
+    exits: every compile goes through it (the backend, the benchmark's peers, the export's
+    measurements).
+
+    Why one: OpenVINO 2026.5's CPU plugin (one per ``Core``) gives the thread that compiles an
+    alternate signal stack of its own (``sigaltstack``, sized for AMX state) and puts back the
+    one it found when its ``Core`` is destroyed. Two ``Core`` objects destroyed in the order
+    they were made left the main thread on the first one's unmapped stack, and the next
+    signal (Ctrl-C, SIGTERM, any Python handler) killed the process with SIGSEGV (measured:
+    ``si_code`` SI_KERNEL, the kernel could not write the signal frame). With one ``Core``
+    the stack it sets lives as long as the process.
+    """
+    global _CORE
+    with _CORE_LOCK:
+        if _CORE is None:
+            import openvino as ov
+
+            _CORE = ov.Core()
+        return _CORE
+
+
 def compile_model(plan: OpenVINOPlan):
     """``(compiled model, compile seconds)`` of ``plan``: the one place OpenVINO compiles
-    an OmniUnet (the backend and the benchmark's OpenVINO peers).
+    an OmniUnet (the backend and the benchmark's OpenVINO peers), on :func:`core`.
 
     Raises:
         ProviderError: the device lacks the precision asked for.
         ModelError: OpenVINO cannot read or compile the file (its reason, on one line).
     """
-    import openvino as ov
-
-    core = ov.Core()
+    core_ = core()
     try:
-        caps = [str(c) for c in core.get_property(plan.device, "OPTIMIZATION_CAPABILITIES")]
+        caps = [str(c) for c in core_.get_property(plan.device, "OPTIMIZATION_CAPABILITIES")]
     except Exception as exc:  # OpenVINO raises RuntimeError for a device it lacks
         raise ProviderError(one_line(f"OpenVINO has no {plan.device} device here: {exc}")) from None
     if plan.precision != "f32" and _CAPABILITY[plan.precision] not in caps:
@@ -138,7 +162,7 @@ def compile_model(plan: OpenVINOPlan):
                             f" not offer it (it offers {', '.join(caps)})")
     t0 = time.perf_counter()
     try:
-        compiled = core.compile_model(str(plan.model), plan.device, plan.properties)
+        compiled = core_.compile_model(str(plan.model), plan.device, plan.properties)
     except Exception as exc:  # OpenVINO's own exception types
         raise ModelError(one_line(f"OpenVINO cannot compile model {plan.model}: {type(exc).__name__}: {exc}")) from None
     return compiled, time.perf_counter() - t0
@@ -161,7 +185,8 @@ class OpenVINOBackend(Backend):
         flush_denormals: accepted as the other backends do, never passed to OpenVINO (it would set
             FTZ/DAZ on the calling thread: the module docstring).
         reference: the ONNX Runtime CPU backend the parity run compares with; default a new
-            one on the same file, dropped after the check.
+            one on the same file without denormal flushing (which would set FTZ/DAZ on the
+            caller's thread), dropped after the check.
 
     Runs are serialised (one infer request; OpenVINO's requests are not thread-safe).
 
@@ -207,8 +232,10 @@ class OpenVINOBackend(Backend):
         from .onnxrt import OnnxRuntimeBackend
 
         try:
+            # Its own reference never flushes denormals: OpenVINO does not either, and ONNX
+            # Runtime's flag sets FTZ/DAZ on the thread that creates the session (the caller's).
             ref = reference or OnnxRuntimeBackend(self.path, "cpu", threads=int(self.plan.properties[
-                "INFERENCE_NUM_THREADS"]), flush_denormals=self.flush_denormals)
+                "INFERENCE_NUM_THREADS"]), flush_denormals=False)
             qdq = ref.qdq if isinstance(ref, OnnxRuntimeBackend) else is_qdq(self.path)
             result = parity(self, ref, reduced=self.plan.precision != "f32" or qdq)
         except (OmniUnetError, OSError, ValueError) as exc:

@@ -180,6 +180,37 @@ def test_openvino_leaves_the_callers_floats_alone(untrained_onnx, cache):
     assert tiny * 1.0 != 0.0 and "CPU_DENORMALS_OPTIMIZATION" not in ov.plan.properties
 
 
+_SIGNAL_AFTER_TWO_BACKENDS = """
+import gc, os, signal, sys, time
+from omniunet_edge.backends.openvino import OpenVINOBackend, core
+from omniunet_edge.providers import OpenVINOConfig
+cfg = OpenVINOConfig(model_cache=False)
+a = OpenVINOBackend(sys.argv[1], openvino=cfg)
+b = OpenVINOBackend(sys.argv[1], openvino=cfg)
+del a; gc.collect()  # dropped in the order they were made, as device="auto" or a reload does
+del b; gc.collect()
+caught = []
+signal.signal(signal.SIGINT, lambda *_: caught.append(1))
+os.kill(os.getpid(), signal.SIGINT)
+time.sleep(0.2)
+print("signal handled" if caught else "signal lost", core() is core())
+"""
+
+
+@needs_openvino
+def test_a_signal_after_two_backends_is_handled(untrained_onnx, cache):
+    """Two OpenVINO backends made and dropped in that order, then a signal: the process runs
+    its handler and goes on (with a ``Core`` per compile, OpenVINO 2026.5 left the thread on
+    an unmapped alternate signal stack and the signal killed it with SIGSEGV)."""
+    import subprocess
+
+    r = subprocess.run([sys.executable, "-c", _SIGNAL_AFTER_TWO_BACKENDS, str(untrained_onnx)],
+                       capture_output=True, text=True, timeout=300)
+    if r.returncode == 0 and "refused" in r.stderr:
+        pytest.skip("OpenVINO refuses this model on this host")
+    assert (r.returncode, r.stdout.strip()) == (0, "signal handled True"), r.stderr[-2000:]
+
+
 @needs_openvino
 def test_openvino_is_refused_where_it_disagrees(untrained_onnx, small_onnx, cache):
     """The parity check refuses a compiled model whose results differ from the CPU
