@@ -382,3 +382,31 @@ def test_weight_sets_differ_from_each_other_and_the_rule(sets, small_state_dict,
     ratios = [float(out[k].max()) for k in out if k.endswith(("norm1.weight", "norm2.weight"))]
     assert max(ratios) >= 20 and min(ratios) == 1.0
     assert sum(r >= 20 for r in ratios) >= 5
+
+
+def test_the_export_writes_the_engine_its_gate_refused(outlier_onnx, tmp_path, monkeypatch):
+    """The export's last step on a report whose graph missed the target on OpenVINO: the file
+    it leaves says so (``omniunet.refused_engines``), and says nothing where OpenVINO met it.
+    The lowering itself is replaced by a copy (its own tests are above)."""
+    import shutil
+
+    from omniunet_edge.contract import ModelInfo
+    from omniunet_edge.engines import read_metadata
+    from omniunet_export import exporter, precision
+    from omniunet_export.int8 import Int8Report, Trial
+
+    info = ModelInfo.from_metadata(read_metadata(outlier_onnx))
+    for ov, refused in (((0.97, 0.96), ("openvino",)), ((0.995, 0.994), ())):
+        report = Int8Report(target=0.99, final=Trial((), (0.995,)), full=Trial((), (0.995,)), openvino=Trial((), ov))
+
+        def lowered(fp32, low, prec, report=report, **kw):
+            shutil.copyfile(fp32, low)
+            return precision.Agreement((0.995,), int8=report)
+
+        monkeypatch.setattr(precision, "lower_precision", lowered)
+        path = tmp_path / f"model_{len(refused)}.onnx"
+        shutil.copyfile(outlier_onnx, path)
+        exporter._lower(path, info, "int8", H, W, None, False, None)
+        got = ModelInfo.from_metadata(read_metadata(path))
+        assert got.precision == "int8" and got.refused_engines == refused
+        assert not list(tmp_path.glob("*.int8"))  # the lowering's own file is gone
