@@ -124,6 +124,12 @@ def check_rgb(rgb: object, size: tuple[int, int]) -> NDArray[np.uint8]:
     return plain
 
 
+#: Thermal images in a 16-bit encoding: Celsius = raw * scale + offset. The default is the
+#: Optris libirimager 16-bit format, T = (raw - 1000) / 10; check your driver's. The runtime
+#: takes Celsius floats only; the ROS wing and the bag replay convert with this.
+OPTRIS_16BIT = (0.1, -100.0)
+
+
 def check_frame(
     name: str, frame: object, size: tuple[int, int], floats_only: bool = False
 ) -> tuple[NDArray, NDArray[np.bool_] | None]:
@@ -135,7 +141,12 @@ def check_frame(
     dt = frame.dtype
     ok_dtype = dt.kind == "f" or (not floats_only and dt.kind == "u" and dt.itemsize == 2)
     if frame.shape != size or not ok_dtype:
-        raise InputError(f"{name} frame must be {size} {kinds}, got {describe(frame)}")
+        hint = ""
+        if floats_only and dt.kind in "ui":  # a raw camera image where Celsius was expected
+            scale, offset = OPTRIS_16BIT
+            hint = (f"; it holds Celsius: convert a raw integer image first (Optris 16-bit: raw * {scale:g}"
+                    f" {'-' if offset < 0 else '+'} {abs(offset):g}; check your driver's)")
+        raise InputError(f"{name} frame must be {size} {kinds}, got {describe(frame)}{hint}")
     return _plain(frame)
 
 

@@ -128,7 +128,7 @@ class OnnxRuntimeBackend(Backend):
                                                      disabled_optimizers=disabled)
             except Exception as exc:  # onnxruntime raises its own unrelated exception types
                 raise ModelError(one_line(f"cannot load model {load}: {type(exc).__name__}: {exc}"
-                                          + _checkpoint_hint(path))) from None
+                                          + (_checkpoint_hint(path) or _corrupt_hint(exc)))) from None
         self._check_provider_created(device)
         log.info("session for %s ready in %.1f s", path.name, time.perf_counter() - t0)
         meta = self._session.get_modelmeta().custom_metadata_map
@@ -265,6 +265,14 @@ def _checkpoint_hint(path: Path) -> str:
     if head.startswith(_CHECKPOINT_MAGIC) or path.suffix.lower() in (".pt", ".pth", ".ckpt"):
         return (f" ({path.name} looks like a PyTorch checkpoint, not an exported model: make one with"
                 f" `omniunet-export {path} -o {path.with_suffix('.onnx').name}`)")
+    return ""
+
+
+def _corrupt_hint(exc: Exception) -> str:
+    """Where ONNX Runtime could not parse the file at all, what that means."""
+    if "INVALID_PROTOBUF" in str(exc) or "Protobuf parsing failed" in str(exc):
+        return (" (the file is not a complete ONNX graph: truncated or corrupt; copy it again from where it was"
+                " made, or export it again with omniunet-export)")
     return ""
 
 

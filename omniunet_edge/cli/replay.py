@@ -157,6 +157,10 @@ def run(args: argparse.Namespace, seg, progress) -> int:
                   + (f"; mean {s['mean_total_ms']:.1f} ms" if s["mean_total_ms"] is not None else "")
                   + f"; maps and summary.json in {args.output}")
             _say([f"{r['id']} skipped: {r['error']}" for r in s["per_frame"] if "error" in r], "frame ")
+            if s["segmented"] == 0:  # nothing usable: a wrong folder, dtype or model size, not a run
+                print(f"omniunet-segment: no frame of {args.frames} could be segmented ({s['skipped']} skipped,"
+                      " reasons above)", file=sys.stderr)
+                rc = 1
         else:
             from ..replay.bag import replay_bag
 
@@ -167,6 +171,10 @@ def run(args: argparse.Namespace, seg, progress) -> int:
             print(f"replayed {args.bag} -> {args.output}: {s.line()}")
             _say([f"at {stamp:.3f} s failed: {reason}" for stamp, reason in s.failed], "frame ")
             _say([f"{topic} at bag time {t} ns skipped: {reason}" for topic, t, reason in s.damaged], "message on ")
+            if s.segmented == 0 and s.complete:
+                print(f"omniunet-segment: no set of {args.bag} could be segmented ({len(s.failed)} failed,"
+                      f" {s.synchronised} synchronised)", file=sys.stderr)
+                rc = 1
             if not s.complete:
                 print(f"omniunet-segment: bag {args.bag} is damaged ({s.storage_error}); {args.output} holds the"
                       f" {s.segmented} sets segmented before the damage", file=sys.stderr)

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from ..checks import OPTRIS_16BIT
 from ..errors import InputError
 from ..result import Segmentation
 
@@ -27,9 +28,6 @@ ENCODINGS: dict[str, tuple[str, int]] = {
     "mono8": ("u1", 1), "8UC1": ("u1", 1), "mono16": ("u2", 1), "16UC1": ("u2", 1),
     "32FC1": ("f4", 1), "64FC1": ("f8", 1),
 }
-#: Thermal images in a 16-bit encoding: Celsius = raw * scale + offset. The default is the
-#: Optris libirimager 16-bit format, T = (raw - 1000) / 10; check your driver's.
-OPTRIS_16BIT = (0.1, -100.0)
 
 # Topic names of the node's outputs, as Isaac ROS segmentation names them where it has one.
 # Relative names: they resolve under the node's namespace (:func:`resolve_topic`).

@@ -226,3 +226,18 @@ def test_a_failed_bag_replay_leaves_no_video(small_onnx, cal_file, tmp_path, cap
                    "-o", str(tmp_path / "out"), "--video", str(tmp_path / "v.mp4"), "--no-progress"])
     assert rc == 1 and "is damaged" in capsys.readouterr().err
     assert not (tmp_path / "out").exists() and not (tmp_path / "v.mp4").exists()
+
+
+def test_a_folder_with_no_usable_frame_fails(small_onnx, cal_file, tmp_path, capsys):
+    """Every thermal frame a raw 16-bit image: each is skipped with the conversion it needs,
+    and a run that segmented nothing exits 1 (it exited 0 with "segmented 0")."""
+    raw_folder(tmp_path / "in", n=2)
+    for f in (tmp_path / "in" / "thermal").glob("*.npy"):
+        np.save(f, np.full((SMALL_CALIBRATION.thermal.height, SMALL_CALIBRATION.thermal.width), 3000, np.uint16))
+    rc = cli.main(["--model", str(small_onnx), "--calibration", str(cal_file), "--frames", str(tmp_path / "in"),
+                   "-o", str(tmp_path / "out"), "--no-progress"])
+    out, err = capsys.readouterr()
+    assert rc == 1 and "segmented 0" in out and "skipped 3" in out  # f003: raw_folder's corrupt PNG
+    assert "omniunet-segment: frame f000 skipped: thermal frame must be" in err
+    assert "convert a raw integer image first (Optris 16-bit: raw * 0.1 - 100; check your driver's)" in err
+    assert f"omniunet-segment: no frame of {tmp_path / 'in'} could be segmented (3 skipped, reasons above)" in err

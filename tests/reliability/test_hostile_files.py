@@ -58,7 +58,10 @@ def test_truncated_onnx(tmp_path, small_onnx, fraction):
     data = small_onnx.read_bytes()
     path = tmp_path / "cut.onnx"
     path.write_bytes(data[: int(len(data) * fraction)])
-    refused(ModelError, Segmenter, path, device="cpu", calibration=SMALL_CALIBRATION)
+    msg = refused(ModelError, Segmenter, path, device="cpu", calibration=SMALL_CALIBRATION)
+    if fraction in (0.5, 0.9):  # cut inside the weights: ONNX Runtime cannot parse it; what to do is said
+        assert msg.endswith("(the file is not a complete ONNX graph: truncated or corrupt; copy it again from where"
+                            " it was made, or export it again with omniunet-export)"), msg
 
 
 def test_garbage_empty_and_directory(tmp_path):
