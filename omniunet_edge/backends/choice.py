@@ -3,7 +3,10 @@
 Where OpenVINO is installed and ONNX Runtime would run the model on its CPU (or OpenVINO)
 provider, the OpenVINO backend is compiled and checked against ONNX Runtime's CPU provider
 (:func:`.parity.parity`); if it passes, both run the same seeded frame, one warm-up run and
-then :data:`CHOICE_RUNS` timed runs each, interleaved, and the lower median wins. The choice
+then :data:`CHOICE_RUNS` timed runs each, interleaved; OpenVINO wins only where its fastest run
+is below :data:`OPENVINO_MARGIN` of ONNX Runtime's (the fastest run is what other work on the
+host disturbs least; the margin keeps the reference engine on a near tie, which three runs of
+a 5 ms model on a busy machine flipped either way from one measurement to the next). The choice
 and its figures are logged, kept on the chosen backend (``Backend.selection``, which
 ``omniunet-check`` writes to its JSON) and recorded in the cache
 (:func:`record_path`: beside OpenVINO's compiled models, named by the model's sha256 and a
@@ -31,8 +34,10 @@ from .base import Backend, seeded_feeds
 
 log = logging.getLogger(__name__)
 
-#: Timed runs per backend after one warm-up run each (the median is compared).
-CHOICE_RUNS = 3
+#: Timed runs per backend after one warm-up run each (their fastest is compared).
+CHOICE_RUNS = 5
+#: OpenVINO is chosen only where its fastest run takes less than this fraction of ONNX Runtime's.
+OPENVINO_MARGIN = 0.95
 #: CPU flags the engines' kernels depend on (/proc/cpuinfo names).
 HOST_FLAGS = ("avx2", "avx512f", "avx512_vnni", "avx512_bf16", "amx_tile", "amx_bf16", "amx_int8")
 
@@ -127,13 +132,20 @@ def choose(ort: Backend, *, threads: int | None, openvino: OpenVINOConfig, flush
     if rec is not None:
         return _chosen(ov, rec, "record", path)
     times = measure({"onnxruntime": ort, "openvino": ov})
-    figures = {name: {"median_ms": statistics.median(t), "runs_ms": t} for name, t in times.items()}
-    chosen = min(figures, key=lambda n: figures[n]["median_ms"])
+    figures = {name: {"min_ms": min(t), "median_ms": statistics.median(t), "runs_ms": t} for name, t in times.items()}
+    ov_ms, ort_ms = figures["openvino"]["min_ms"], figures["onnxruntime"]["min_ms"]
+    chosen = "openvino" if ov_ms < OPENVINO_MARGIN * ort_ms else "onnxruntime"
+    if chosen == "openvino":
+        reason = f"openvino was faster: fastest run {ov_ms:.1f} ms against {ort_ms:.1f} ms of {len(times['openvino'])}"
+    elif ov_ms < ort_ms:
+        reason = (f"onnxruntime kept: openvino's fastest run {ov_ms:.1f} ms is within {100 * (1 - OPENVINO_MARGIN):g} %"
+                  f" of {ort_ms:.1f} ms")
+    else:
+        reason = f"onnxruntime was faster: fastest run {ort_ms:.1f} ms against {ov_ms:.1f} ms of {len(times['openvino'])}"
     rec = {"sha256": sha, "host": host, "chosen": chosen, "figures": figures,
            "providers": {"onnxruntime": ort.providers, "openvino": ov.providers},
            "openvino_parity": ov.parity.to_dict(), "openvino_precision": ov.precision,
-           "reason": f"{chosen} was faster: median {figures[chosen]['median_ms']:.1f} ms against"
-                     f" {max(f['median_ms'] for f in figures.values()):.1f} ms over {CHOICE_RUNS} runs",
+           "reason": reason,
            "created": _now()}
     _write(path, rec)
     return _chosen(ov if chosen == "openvino" else ort, rec, "measured", path)

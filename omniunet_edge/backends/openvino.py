@@ -244,8 +244,8 @@ class OpenVINOBackend(Backend):
             raise ProviderError(f"backend 'openvino' ({self.plan.precision}) refused: OpenVINO's results on"
                                 f" {self.path.name} differ from ONNX Runtime CPU's on a seeded frame"
                                 f" ({result.figures()}; it needs {result.rule()}); use backend='onnxruntime'")
-        log.info("OpenVINO (%s) agrees with ONNX Runtime CPU on %s: %s", self.precision, self.path.name,
-                 result.figures())
+        log.info("OpenVINO (%s%s) agrees with ONNX Runtime CPU on %s: %s", self.precision,
+                 ", INT8 graph: labels gated" if qdq else "", self.path.name, result.figures())
         return result
 
     def _signature(self) -> dict[str, tuple[str, tuple[int, ...]]]:

@@ -245,11 +245,15 @@ class CheckReport:
                  + (", UNTRAINED" if m.get("untrained") else "") + ")",
                  f"  under test: {self.providers['session'][0]} (device {self.device}); reference:"
                  f" {self.reference['path']} on CPU" + (" (the model itself)" if self.reference.get("same_file") else "")]
+        auto = self.providers.get("auto_choice")
+        if auto and auto.get("reason"):
+            lines.append(f"  device auto chose {auto.get('chosen')}: {auto['reason']}"
+                         + (" (from the record)" if auto.get("source") == "record" else ""))
         for src, a in s["agreement_by_source"].items():
             lines.append(f"  {src}: {a['frames']} frames, label agreement mean {_pct(a['mean'])}, worst {_pct(a['worst'])}")
         gate = s.get("gate_comparable")
         if gate and gate.get("mean") is not None:
-            lines.append(f"  export-gate frames ({gate['what']}): mean {gate['mean']:.4f} on {gate['frames']} frames")
+            lines.append(f"  export-gate frames ({gate['what']}): mean {_pct(gate['mean'])} on {gate['frames']} frames")
         pc = ", ".join(f"{k} {_pct(v['agreement'])}" for k, v in s["per_class"].items() if v["agreement"] is not None)
         lines.append(f"  per class (reference labels): {pc or 'none'}")
         dl = "n/a" if s["max_dlogit"] is None else f"{s['max_dlogit']:.3g}"

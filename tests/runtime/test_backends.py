@@ -258,14 +258,16 @@ def test_auto_takes_the_faster_and_records_it(untrained_onnx, cache, monkeypatch
 
     def measure(backends, runs=choice.CHOICE_RUNS):
         calls.append(sorted(backends))
-        return {name: [10.0, 11.0, 12.0] if name == faster else [20.0, 21.0, 22.0] for name in backends}
+        return {name: [12.0, 10.0, 11.0, 30.0, 11.0] if name == faster else [20.0, 21.0, 22.0, 20.5, 25.0]
+                for name in backends}
 
     monkeypatch.setattr(choice, "measure", measure)
     seg = Segmenter(untrained_onnx, device="auto")
     assert seg.session.name == faster and calls == [["onnxruntime", "openvino"]]
     sel = seg.session.selection
-    assert sel["source"] == "measured" and sel["chosen"] == faster and sel["figures"][faster]["median_ms"] == 11.0
-    assert sel["reason"] == f"{faster} was faster: median 11.0 ms against 21.0 ms over 3 runs"
+    assert sel["source"] == "measured" and sel["chosen"] == faster and sel["figures"][faster]["min_ms"] == 10.0
+    assert sel["figures"][faster]["median_ms"] == 11.0
+    assert sel["reason"] == f"{faster} was faster: fastest run 10.0 ms against 20.0 ms of 5"
     rec = json.loads(open(sel["record"]).read())
     assert rec["sha256"] == sha256_file(untrained_onnx) and rec["chosen"] == faster
     assert rec["host"] == choice.host_identity(rec["host"]["threads"], "f32")
@@ -278,6 +280,18 @@ def test_auto_takes_the_faster_and_records_it(untrained_onnx, cache, monkeypatch
     open(sel["record"], "w").write("{not json")  # a damaged record is measured again, not trusted
     monkeypatch.setattr(choice, "measure", measure)
     assert Segmenter(untrained_onnx, device="auto").session.selection["source"] == "measured" and len(calls) == 2
+
+
+@needs_openvino
+def test_a_near_tie_keeps_onnxruntime(untrained_onnx, cache, monkeypatch):
+    """OpenVINO's fastest run 3 % below ONNX Runtime's: within the margin, the reference
+    engine stays (a tie measured on a busy host flipped from one load to the next)."""
+    _openvino_or_skip(untrained_onnx)
+    monkeypatch.setattr(choice, "measure", lambda backends, runs=choice.CHOICE_RUNS: {
+        "onnxruntime": [10.0, 10.5, 11.0, 10.2, 10.1], "openvino": [9.7, 9.8, 12.0, 9.9, 10.0]})
+    sel = Segmenter(untrained_onnx, device="auto").session.selection
+    assert sel["chosen"] == "onnxruntime"
+    assert sel["reason"] == "onnxruntime kept: openvino's fastest run 9.7 ms is within 5 % of 10.0 ms"
 
 
 def test_the_record_is_keyed_by_what_the_figures_depend_on(tmp_path):
