@@ -144,7 +144,6 @@ def run_set(name: str, args, cfg, work: Path) -> dict[str, object]:
     from omniunet_export.measure import HeldOut, engines_here, host_kernels
 
     from omniunet_edge.backends.openvino import openvino_version
-
     from omniunet_edge.memory import peak_rss_mb, reset_peak_rss
 
     t0 = time.perf_counter()
