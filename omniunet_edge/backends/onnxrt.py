@@ -26,6 +26,7 @@ from pathlib import Path
 
 from numpy.typing import NDArray
 
+from .. import fpenv
 from ..checks import MAX_THREADS, check_count, check_flag, check_instance
 from ..contract import ModelInfo, sha256_file
 from ..engines import BuildRecord, PrebuiltEngine, build_watch, choose_model_file, ep_context_options, read_metadata
@@ -73,9 +74,11 @@ class OnnxRuntimeBackend(Backend):
             (timm's init) make denormal activations, each many times slower on x86: the FP32
             graph of such a weight set took 2022 ms a frame without, 1076 ms with, labels
             equal on every held-out frame. ONNX Runtime also sets the mode on the thread that
-            creates the session, and threads it starts later inherit it, so it changes the
-            embedding process: off by default in the library; the project's own processes
-            (:data:`OWN_PROCESS_FLUSH_DENORMALS`) turn it on.
+            creates the first such session of a process; the session is therefore created in
+            :func:`fpenv.kept` (the caller's floats stay as they were: a 1e308 translation in a
+            rig file read afterwards is still refused) and runs in :func:`fpenv.flushing` (FTZ/DAZ
+            on the calling thread for the call only, x86-64). Off by default in the library;
+            the project's own processes (:data:`OWN_PROCESS_FLUSH_DENORMALS`) turn it on.
 
     Raises:
         ModelError: ``model_path`` is not a path, or the file is missing, corrupt, or not an
@@ -124,8 +127,9 @@ class OnnxRuntimeBackend(Backend):
         t0 = time.perf_counter()
         with self._watch_engine_build():
             try:
-                self._session = ort.InferenceSession(str(load), so, providers=provider_args,
-                                                     disabled_optimizers=disabled)
+                with fpenv.kept():  # set_denormal_as_zero would leave FTZ/DAZ on this thread
+                    self._session = ort.InferenceSession(str(load), so, providers=provider_args,
+                                                         disabled_optimizers=disabled)
             except Exception as exc:  # onnxruntime raises its own unrelated exception types
                 raise ModelError(one_line(f"cannot load model {load}: {type(exc).__name__}: {exc}"
                                           + (_checkpoint_hint(path) or _corrupt_hint(exc)))) from None
@@ -186,8 +190,9 @@ class OnnxRuntimeBackend(Backend):
             raise ProviderError(f"device 'openvino' refused: {why}; use device='cpu'")
         log.warning("%s; running on the CPU provider", why)
         self.disabled_optimizers = disabled_optimizers(self.qdq, CPU)
-        self._session = ort.InferenceSession(str(self.path), so, providers=[CPU],
-                                             disabled_optimizers=self.disabled_optimizers)
+        with fpenv.kept():
+            self._session = ort.InferenceSession(str(self.path), so, providers=[CPU],
+                                                 disabled_optimizers=self.disabled_optimizers)
 
     def _check_provider_created(self, device: str) -> None:
         """ONNX Runtime drops a provider it cannot create (a failed CUDA or TensorRT load, an
@@ -244,7 +249,9 @@ class OnnxRuntimeBackend(Backend):
                 binding.bind_output(name, "cpu")
             self._session.run_with_iobinding(binding)
             return binding.copy_outputs_to_cpu()
-        return self._session.run(list(outputs), feeds)
+        # The calling thread computes its share of the graph: flushed too, for the call only.
+        with fpenv.flushing(self.flush_denormals):
+            return self._session.run(list(outputs), feeds)
 
 
 #: The name the runtime's session had before there were other backends.

@@ -238,30 +238,78 @@ def test_openvino_provider_never_runs_a_graph_the_export_refused_there(small_onn
 _DENORMAL_PROBE = """
 import sys, numpy as np
 from omniunet_edge.segmenter import Segmenter
-from omniunet_edge.errors import InputError
+from omniunet_edge.errors import CalibrationError, InputError
+from omniunet_edge.calibration import Calibration
+from omniunet_edge.sample import SMALL_RIG
+from omniunet_edge.backends.base import seeded_feeds
 x = np.array([1e-40], np.float32)
 assert x[0] * np.float32(2) != 0  # IEEE denormals before
 flush = sys.argv[2] == "1"
 seg = Segmenter(sys.argv[1], device="cpu", flush_denormals=flush)
 entry = seg.session._session.get_session_options().get_session_config_entry("session.set_denormal_as_zero") \\
     if flush else None
+seg.session.run(*seeded_feeds(seg.session.size, seed=0))
 print(seg.session.flush_denormals, entry, float(x[0] * np.float32(2)) == 0.0)
 try:
     Segmenter(sys.argv[1], device="cpu", flush_denormals="yes")
 except InputError as exc:
     print(exc)
+rig = SMALL_RIG.to_dict()
+rig["translation_m"] = [1e308, 0, 0]
+try:
+    Calibration.from_dict(rig)
+except CalibrationError as exc:
+    print("refused:", "at most 10 m" in str(exc))
 """
 
 
 @pytest.mark.parametrize("flush", [False, True])
 def test_flush_denormals_and_what_it_does_to_the_calling_thread(small_onnx, flush):
-    """In a process of its own: by default the Segmenter leaves the caller's IEEE denormals
-    alone; ``flush_denormals=True`` sets ONNX Runtime's ``session.set_denormal_as_zero``,
-    which flushes them on the creating thread too (why the library leaves it off)."""
+    """In a process of its own (its first session): ``flush_denormals=True`` sets ONNX Runtime's
+    ``session.set_denormal_as_zero``, which flushed the creating thread too; the backend now
+    keeps the caller's floating-point environment across the load and each run (fpenv), so
+    the caller's denormals survive and a hostile rig read afterwards is still refused."""
     import subprocess
     import sys
 
     out = subprocess.run([sys.executable, "-c", _DENORMAL_PROBE, str(small_onnx), "1" if flush else "0"],
                          capture_output=True, text=True, timeout=120, check=True).stdout.splitlines()
-    assert out[0] == ("True 1 True" if flush else "False None False")
+    assert out[0] == ("True 1 False" if flush else "False None False")
     assert out[1] == "flush_denormals must be True or False, got 'yes'"
+    assert out[2] == "refused: True"
+
+
+def test_fpenv_flushes_for_the_block_only():
+    """``fpenv.flushing``: FTZ/DAZ inside the block (x86-64 with glibc), the caller's
+    environment after it, also when the block raises; ``kept`` undoes a change made inside."""
+    import platform
+
+    from omniunet_edge import fpenv
+
+    tiny = float("1e-320")
+    if not fpenv.AVAILABLE or platform.machine().lower() not in ("x86_64", "amd64"):
+        pytest.skip("fpenv sets FTZ/DAZ on x86-64 Linux only")
+    assert tiny * 1.0 != 0.0
+    with fpenv.flushing():
+        assert tiny * 1.0 == 0.0
+    assert tiny * 1.0 != 0.0
+    with pytest.raises(ZeroDivisionError), fpenv.flushing():
+        1 / 0
+    assert tiny * 1.0 != 0.0
+    with fpenv.flushing(False):
+        assert tiny * 1.0 != 0.0
+    with fpenv.kept():
+        with fpenv.flushing():
+            pass
+        fpenv._put(_flushed_env(fpenv))  # a change left inside: kept() undoes it
+        assert tiny * 1.0 == 0.0
+    assert tiny * 1.0 != 0.0
+
+
+def _flushed_env(fpenv):
+    import ctypes
+
+    env = fpenv._get()
+    mx = int.from_bytes(env.raw[fpenv._MXCSR_OFFSET:fpenv._MXCSR_OFFSET + 4], "little") | fpenv._FTZ_DAZ
+    ctypes.memmove(ctypes.addressof(env) + fpenv._MXCSR_OFFSET, mx.to_bytes(4, "little"), 4)
+    return env
