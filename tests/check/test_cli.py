@@ -22,7 +22,6 @@ from omniunet_edge.check.run import SAMPLE_SEEDS, sample_inputs
 from omniunet_edge.check.verdict import CheckReport
 from omniunet_edge.cli.check import main
 from omniunet_edge.providers import CPU
-from omniunet_edge.registration import Registrar
 from omniunet_edge.sample import synthetic_scene
 from omniunet_edge.segmenter import Segmenter
 
@@ -228,15 +227,10 @@ def test_a_latency_budget_it_cannot_meet(small_onnx, capsys):
 
 
 def baseprod(root: Path, n: int) -> Path:
-    reg = Registrar(SMALL_CALIBRATION)
-    for d in ("imgs", "depths", "thermals"):
-        (root / d).mkdir(parents=True)
+    from ..replay.test_folder import baseprod_frame
+
     for k in range(n):
-        s = synthetic_scene(SMALL_CALIBRATION, seed=50 + k)
-        depth = s.depth.astype(np.float64)
-        cv2.imwrite(str(root / "imgs" / f"{k}.png"), np.ascontiguousarray(reg.crop(s.rgb))[..., ::-1])
-        np.savetxt(root / "depths" / f"{k}d.csv", reg.crop(depth), delimiter=",", fmt="%.2f")
-        np.savetxt(root / "thermals" / f"{k}t.csv", reg.register(s.thermal, depth), delimiter=",", fmt="%.2f")
+        baseprod_frame(root, str(k), seed=50 + k, fmt="%.2f")
     return root
 
 

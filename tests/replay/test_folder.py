@@ -41,6 +41,22 @@ def raw_folder(root, n=4):
     return scenes
 
 
+def baseprod_frame(root, name, seed, *, depth_name=None, fmt="%.6f"):
+    """One frame of the synthetic scene ``seed`` in the BASEPROD layout under ``root``:
+    imgs/<name>.png, depths/<name>d.csv (or ``depth_name``), thermals/<name>t.csv, cropped and
+    registered as the dataset has them; returns (rgb, depth, thermal) as written."""
+    reg = Registrar(SMALL_CALIBRATION)
+    for sub in ("imgs", "depths", "thermals"):
+        (root / sub).mkdir(parents=True, exist_ok=True)
+    s = synthetic_scene(SMALL_CALIBRATION, seed=seed)
+    depth = s.depth.astype(np.float64)
+    rgb_c, depth_c, th_c = np.ascontiguousarray(reg.crop(s.rgb)), reg.crop(depth), reg.register(s.thermal, depth)
+    cv2.imwrite(str(root / "imgs" / f"{name}.png"), rgb_c[..., ::-1])
+    np.savetxt(root / "depths" / (depth_name or f"{name}d.csv"), depth_c, delimiter=",", fmt=fmt)
+    np.savetxt(root / "thermals" / f"{name}t.csv", th_c, delimiter=",", fmt=fmt)
+    return rgb_c, depth_c, th_c
+
+
 def test_raw_folder(tmp_path, seg):
     scenes = raw_folder(tmp_path / "in")
     summary = replay_folder(seg, tmp_path / "in", tmp_path / "out", figures=True)
@@ -95,21 +111,13 @@ def test_an_interrupted_run_says_so_in_its_summary(tmp_path, seg):
 
 
 def test_baseprod_folder(tmp_path, seg):
-    reg = Registrar(SMALL_CALIBRATION)
     root = tmp_path / "set"
-    for sub in ("imgs", "depths", "thermals"):
-        (root / sub).mkdir(parents=True)
-    s = synthetic_scene(SMALL_CALIBRATION, seed=5)
-    depth = s.depth.astype(np.float64)
-    rgb_c, depth_c, th_c = reg.crop(s.rgb), reg.crop(depth), reg.register(s.thermal, depth)
-    cv2.imwrite(str(root / "imgs" / "a.png"), np.ascontiguousarray(rgb_c)[..., ::-1])
-    np.savetxt(root / "depths" / "ad.csv", depth_c, delimiter=",", fmt="%.6f")
-    np.savetxt(root / "thermals" / "at.csv", th_c, delimiter=",", fmt="%.6f")
+    rgb_c, _, _ = baseprod_frame(root, "a", seed=5)
     summary = replay_folder(seg, root, tmp_path / "out")
     assert summary["layout"] == "baseprod" and summary["segmented"] == 1
     d = np.loadtxt(root / "depths" / "ad.csv", delimiter=",")
     t = np.loadtxt(root / "thermals" / "at.csv", delimiter=",")
-    ref = seg.segment_registered(np.ascontiguousarray(rgb_c), d, t)
+    ref = seg.segment_registered(rgb_c, d, t)
     assert np.array_equal(cv2.imread(str(tmp_path / "out" / "a.png"))[..., ::-1], ref.colorize())
 
 

@@ -147,17 +147,10 @@ def test_summary_lists_what_it_could_not_use(tmp_path, seg):
 
 
 def test_baseprod_entries_that_do_not_pair_and_special_images(tmp_path, seg):
-    from omniunet_edge.registration import Registrar
+    from .test_folder import baseprod_frame
 
-    reg = Registrar(SMALL_CALIBRATION)
     root = tmp_path / "set"
-    for sub in ("imgs", "depths", "thermals"):
-        (root / sub).mkdir(parents=True)
-    s = synthetic_scene(SMALL_CALIBRATION, seed=1)
-    depth = s.depth.astype(np.float64)
-    cv2.imwrite(str(root / "imgs" / "a.png"), np.ascontiguousarray(reg.crop(s.rgb))[..., ::-1])
-    np.savetxt(root / "depths" / "a.csv", reg.crop(depth), delimiter=",")  # raw naming: pairs with nothing
-    np.savetxt(root / "thermals" / "at.csv", reg.register(s.thermal, depth), delimiter=",")
+    baseprod_frame(root, "a", seed=1, depth_name="a.csv")  # raw naming of the depth: pairs with nothing
     with pytest.raises(InputError, match=r"no frame has depth \(no file pairs with a frame\); e.g. depths/a.csv"
                                          r" pairs with no imgs/ frame .*--modalities rgb,thermal$"):
         replay_folder(seg, root, tmp_path / "out")
