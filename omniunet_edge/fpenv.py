@@ -60,6 +60,14 @@ def _put(env: ctypes.Array | None) -> None:
         _LIBM[1](env)
 
 
+def _with_ftz_daz(env: ctypes.Array) -> ctypes.Array:
+    """A copy of the x86-64 environment ``env`` with MXCSR's FTZ and DAZ bits set."""
+    flushed = ctypes.create_string_buffer(env.raw, _FENV_BYTES)
+    mxcsr = int.from_bytes(flushed.raw[_MXCSR_OFFSET:_MXCSR_OFFSET + 4], "little") | _FTZ_DAZ
+    ctypes.memmove(ctypes.addressof(flushed) + _MXCSR_OFFSET, mxcsr.to_bytes(4, "little"), 4)
+    return flushed
+
+
 @contextmanager
 def kept() -> Iterator[None]:
     """The calling thread's floating-point environment after the block is what it was before."""
@@ -78,10 +86,7 @@ def flushing(on: bool = True) -> Iterator[None]:
     if env is None:
         yield
         return
-    flushed = ctypes.create_string_buffer(env.raw, _FENV_BYTES)
-    mxcsr = int.from_bytes(flushed.raw[_MXCSR_OFFSET:_MXCSR_OFFSET + 4], "little") | _FTZ_DAZ
-    ctypes.memmove(ctypes.addressof(flushed) + _MXCSR_OFFSET, mxcsr.to_bytes(4, "little"), 4)
-    _put(flushed)
+    _put(_with_ftz_daz(env))
     try:
         yield
     finally:

@@ -301,15 +301,7 @@ def test_fpenv_flushes_for_the_block_only():
     with fpenv.kept():
         with fpenv.flushing():
             pass
-        fpenv._put(_flushed_env(fpenv))  # a change left inside: kept() undoes it
+        fpenv._put(fpenv._with_ftz_daz(fpenv._get()))  # a change left inside: kept() undoes it
         assert tiny * 1.0 == 0.0
     assert tiny * 1.0 != 0.0
 
-
-def _flushed_env(fpenv):
-    import ctypes
-
-    env = fpenv._get()
-    mx = int.from_bytes(env.raw[fpenv._MXCSR_OFFSET:fpenv._MXCSR_OFFSET + 4], "little") | fpenv._FTZ_DAZ
-    ctypes.memmove(ctypes.addressof(env) + fpenv._MXCSR_OFFSET, mx.to_bytes(4, "little"), 4)
-    return env
