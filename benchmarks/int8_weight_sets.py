@@ -63,8 +63,7 @@ def interleaved_ms(paths: dict[str, Path], frame, runs: int) -> dict[str, float]
     on OpenVINO too where it is installed (``"int8 openvino"``), interleaved."""
     from omniunet_export.measure import engines_here, latency_ms
 
-    lat = latency_ms(paths, frame, runs, engines=engines_here())
-    return {k: v for k, v in lat.items() if not k.startswith("fp16 ")}
+    return latency_ms(paths, frame, runs, engines=engines_here(), elsewhere=("fp32", "int8"))
 
 
 def torch_ms(ckpt: Path, height: int, width: int, frame, runs: int) -> float:

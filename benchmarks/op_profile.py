@@ -4,7 +4,8 @@
 
 Each graph is opened as the runtime opens it (a QDQ graph without the optimisers
 ``omniunet_edge.providers.disabled_optimizers`` names), run once to warm up and ``--runs``
-times under ONNX Runtime's profiler on one seeded frame (:func:`omniunet_edge.backends.base.seeded_feeds`);
+times under ONNX Runtime's profiler on one seeded frame (:func:`omniunet_edge.backends.base.seeded_feeds`;
+the profile is :func:`omniunet_export.measure.node_profile`'s);
 it prints the mean ms a frame of each op type of the optimised graph (fused nodes under their
 fused type: ``MatMulIntegerToFloat``, ``BiasGelu``), its share and its node count. It is how
 ``docs/int8.md`` splits the INT8 graph's time into what runs in 8 bits and what stays float.
@@ -15,47 +16,26 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import tempfile
 from collections import Counter
 from pathlib import Path
 
 
 def op_times_ms(path: Path, runs: int = 3) -> dict[str, tuple[float, int]]:
-    """Op type -> (mean ms a frame, nodes) of ``path``'s optimised graph, warm-up excluded."""
-    import onnxruntime as ort
+    """Op type -> (mean ms a frame, nodes) of ``path``'s optimised graph, warm-up excluded
+    (:func:`omniunet_export.measure.node_profile`, summed by op type)."""
+    from omniunet_export.measure import node_profile
 
-    from omniunet_edge import contract
     from omniunet_edge.backends.base import seeded_feeds
     from omniunet_edge.contract import ModelInfo
     from omniunet_edge.engines import read_metadata
-    from omniunet_edge.onnxfile import is_qdq
-    from omniunet_edge.providers import disabled_optimizers
 
     info = ModelInfo.from_metadata(read_metadata(path))
-    image, modalities = seeded_feeds((info.height, info.width), seed=0)
-    feeds = {contract.INPUT_IMAGE: image, contract.INPUT_MODALITIES: modalities}
-    with tempfile.TemporaryDirectory(prefix="op_profile.") as tmp:
-        so = ort.SessionOptions()
-        so.log_severity_level = 3
-        so.enable_profiling = True
-        so.profile_file_prefix = str(Path(tmp) / "profile")
-        sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"],
-                                    disabled_optimizers=disabled_optimizers(is_qdq(path)))
-        for _ in range(runs + 1):
-            sess.run(None, feeds)
-        events = json.loads(Path(sess.end_profiling()).read_text())
     total: Counter[str] = Counter()
     count: Counter[str] = Counter()
-    warmed: set[str] = set()
-    for e in events:
-        if e.get("cat") == "Node" and e.get("name", "").endswith("_kernel_time"):
-            if e["name"] not in warmed:  # a node's first event is the warm-up run's
-                warmed.add(e["name"])
-                continue
-            op = e["args"]["op_name"]
-            total[op] += e["dur"]
-            count[op] += 1
-    return {op: (total[op] / 1000 / runs, count[op] // runs) for op in total}
+    for op, ms in node_profile(path, seeded_feeds((info.height, info.width), seed=0), runs).values():
+        total[op] += ms
+        count[op] += 1
+    return {op: (total[op], count[op]) for op in total}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -13,7 +13,7 @@ from __future__ import annotations
 import json
 import statistics
 import time
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -43,15 +43,17 @@ def session(model: Path | str | onnx.ModelProto):
 
 
 class OpenVINOSession:
-    """A graph file compiled by OpenVINO for its CPU as the runtime's OpenVINO backend compiles
-    it (:func:`omniunet_edge.backends.openvino.compile_properties`, f32, no model cache, on the
-    process's one ``Core``), with the ``run(names, feeds)`` of an ONNX Runtime session."""
+    """A graph file compiled by OpenVINO for its CPU by the runtime's own compile path
+    (:func:`omniunet_edge.backends.openvino.compile_model` of its ``openvino_plan``: f32, no
+    model cache, the process's one ``Core``), with the ``run(names, feeds)`` of an ONNX
+    Runtime session. The file must carry the contract metadata (an export, or NNCF's graph
+    of one, which keeps it)."""
 
     def __init__(self, path: Path | str) -> None:
-        from omniunet_edge.backends.openvino import compile_properties, core
+        from omniunet_edge.backends.openvino import compile_model, openvino_plan
         from omniunet_edge.providers import OpenVINOConfig
 
-        self._compiled = core().compile_model(str(path), "CPU", compile_properties(OpenVINOConfig(model_cache=False)))
+        self._compiled, _ = compile_model(openvino_plan(Path(path), OpenVINOConfig(model_cache=False)))
         self._request = self._compiled.create_infer_request()
         self._ports = {p.get_any_name(): p for p in self._compiled.outputs}
 
@@ -122,11 +124,14 @@ def agreement(sess, frame: Frame, reference: np.ndarray) -> float:
 
 
 def latency_ms(paths: dict[str, Path], frame: Frame, runs: int = LATENCY_RUNS,
-               engines: Sequence[str] = ("onnxruntime",)) -> dict[str, float]:
+               engines: Sequence[str] = ("onnxruntime",), elsewhere: Collection[str] | None = None
+               ) -> dict[str, float]:
     """Median ms a frame of each graph on each engine: one warm-up each, then ``runs`` rounds,
-    interleaved. Keys: the graph's (``fp32``) on ONNX Runtime, ``"<graph> <engine>"``
+    interleaved. Every graph runs on ONNX Runtime; those in ``elsewhere`` (default all) on the
+    other ``engines`` too. Keys: the graph's (``fp32``) on ONNX Runtime, ``"<graph> <engine>"``
     (``fp32 openvino``) on another engine."""
-    sessions = {(k if e == "onnxruntime" else f"{k} {e}"): ENGINES[e](p) for e in engines for k, p in paths.items()}
+    sessions = {(k if e == "onnxruntime" else f"{k} {e}"): ENGINES[e](p) for e in engines for k, p in paths.items()
+                if e == "onnxruntime" or elsewhere is None or k in elsewhere}
     f = feeds(frame)
     times: dict[str, list[float]] = {k: [] for k in sessions}
     for s in sessions.values():
@@ -139,27 +144,29 @@ def latency_ms(paths: dict[str, Path], frame: Frame, runs: int = LATENCY_RUNS,
     return {k: statistics.median(v) for k, v in times.items()}
 
 
-def node_times_ms(path: Path, frame: Frame, runs: int = LATENCY_RUNS) -> dict[str, float]:
-    """ms a frame each node of the optimised graph takes (ORT's profiler, mean of ``runs``
-    runs after one warm-up); fused nodes keep the name of the node they replace."""
+def node_profile(path: Path, frame: Frame, runs: int = LATENCY_RUNS) -> dict[str, tuple[str, float]]:
+    """Node -> (op type, ms a frame) of the optimised graph as the runtime opens it (ORT's
+    profiler, mean of ``runs`` runs after one warm-up; the profile is written to a temporary
+    folder); fused nodes keep the name of the node they replace and carry their fused type
+    (``MatMulIntegerToFloat``, ``BiasGelu``)."""
+    import tempfile
+
     import onnxruntime as ort
 
     from omniunet_edge.providers import disabled_optimizers
 
-    so = ort.SessionOptions()
-    so.log_severity_level = 3
-    so.enable_profiling = True
-    so.profile_file_prefix = str(Path(path).with_suffix("")) + "_profile"
-    sess = ort.InferenceSession(str(path), so, providers=[PROVIDER],
-                                disabled_optimizers=disabled_optimizers(is_qdq(path)))
-    f = feeds(frame)
-    sess.run(None, f)
-    for _ in range(runs):
-        sess.run(None, f)
-    profile = Path(sess.end_profiling())
-    events = json.loads(profile.read_text())
-    profile.unlink(missing_ok=True)
-    times: dict[str, float] = {}
+    with tempfile.TemporaryDirectory(prefix="node_profile.") as tmp:
+        so = ort.SessionOptions()
+        so.log_severity_level = 3
+        so.enable_profiling = True
+        so.profile_file_prefix = str(Path(tmp) / "profile")
+        sess = ort.InferenceSession(str(path), so, providers=[PROVIDER],
+                                    disabled_optimizers=disabled_optimizers(is_qdq(path)))
+        f = feeds(frame)
+        for _ in range(runs + 1):
+            sess.run(None, f)
+        events = json.loads(Path(sess.end_profiling()).read_text())
+    times: dict[str, tuple[str, float]] = {}
     seen_warmup: set[str] = set()
     for e in events:
         if e.get("cat") != "Node" or not e.get("name", "").endswith("_kernel_time"):
@@ -168,19 +175,6 @@ def node_times_ms(path: Path, frame: Frame, runs: int = LATENCY_RUNS) -> dict[st
         if name not in seen_warmup:  # the first occurrence is the warm-up run
             seen_warmup.add(name)
             continue
-        times[name] = times.get(name, 0.0) + e["dur"] / 1000 / runs
+        op, ms = times.get(name, (e["args"]["op_name"], 0.0))
+        times[name] = (op, ms + e["dur"] / 1000 / runs)
     return times
-
-
-def group_times_ms(times: dict[str, float], groups: dict[str, tuple[str, ...]]) -> dict[str, float]:
-    """Time of each group's nodes (a profiled node counts for a group node of its name or
-    of its name's stem, ``node_conv2d_1_token_224`` for ``node_conv2d_1``)."""
-    owner = {n: g for g, names in groups.items() for n in names}
-    out = dict.fromkeys(groups, 0.0)
-    for name, ms in times.items():
-        stem = name
-        while stem and stem not in owner:
-            stem = stem.rpartition("_")[0]
-        if stem:
-            out[owner[stem]] += ms
-    return out

@@ -28,7 +28,8 @@ contract metadata, the device, and the compile properties:
   2026.5 sets FTZ/DAZ on the *calling* thread with it (measured: after the compile, the
   embedding process's main thread read 1e-320 as 0, so a hostile rig file's 1e-320 focal
   length and a 1e308 translation passed the calibration's own checks). ONNX Runtime's flag
-  touches its own worker threads only.
+  does the same to the thread that creates a process's first flushing session; its backend
+  keeps the caller's environment around that (:mod:`omniunet_edge.fpenv`).
 """
 
 from __future__ import annotations
@@ -93,20 +94,13 @@ def openvino_plan(path: Path, cfg: OpenVINOConfig, *, threads: int | None = None
                             f" got {cfg.precision!r}")
     metadata = read_metadata(path)
     ModelInfo.from_metadata(metadata)  # a foreign file is refused before any compile
-    # flush_denormals is not passed on: see the module docstring (it would flip the caller's
-    # own thread to FTZ/DAZ).
-    return OpenVINOPlan(path, cfg.device_type, compile_properties(cfg, threads), cfg.precision, dict(metadata))
-
-
-def compile_properties(cfg: OpenVINOConfig, threads: int | None = None) -> dict[str, str]:
-    """The compile properties of :class:`OpenVINOPlan` (the module docstring says why each),
-    for any graph: also the export's, which times its graphs on OpenVINO as the runtime runs
-    them (``omniunet_export.measure``)."""
     props = {"PERFORMANCE_HINT": "LATENCY", "INFERENCE_NUM_THREADS": str(threads or physical_cores()),
              "INFERENCE_PRECISION_HINT": cfg.precision}
     if cfg.model_cache:
         props["CACHE_DIR"] = str((cfg.cache_dir or openvino_dir()) / f"compiled-{cfg.precision}")
-    return props
+    # flush_denormals is not passed on: see the module docstring (it would flip the caller's
+    # own thread to FTZ/DAZ).
+    return OpenVINOPlan(path, cfg.device_type, props, cfg.precision, dict(metadata))
 
 
 def openvino_version() -> str | None:
