@@ -96,17 +96,23 @@ class Backend:
 
     # -- shared ----------------------------------------------------------------------------
 
+    def _engine_refused(self, engine: str) -> str | None:
+        """Why the graph's export refused ``engine`` (``ModelInfo.refused_engines``: an INT8
+        graph runs each engine's own kernels), or None where it did not."""
+        if engine not in self.info.refused_engines:
+            return None
+        return f"the export of {self.path.name} measured this graph on {engine} below its {self.info.precision} gate"
+
     def _check_engine_allowed(self, engine: str) -> None:
-        """Refuse a graph whose export measured it below its gate on ``engine``
-        (``ModelInfo.refused_engines``: an INT8 graph runs each engine's own kernels).
+        """Refuse a graph whose export measured it below its gate on ``engine``.
 
         Raises:
             ProviderError: the metadata names ``engine``.
         """
-        if engine in self.info.refused_engines:
-            raise ProviderError(f"backend {self.name!r} refused: the export of {self.path.name} measured this graph"
-                                f" on {engine} below its {self.info.precision} gate (metadata"
-                                f" {contract.KEY_REFUSED_ENGINES}); use another backend")
+        why = self._engine_refused(engine)
+        if why:
+            raise ProviderError(f"backend {self.name!r} refused: {why} (metadata {contract.KEY_REFUSED_ENGINES});"
+                                " use another backend")
 
     def _check_signature(self) -> None:
         expected = contract.io_signature(self.info.height, self.info.width, self.info.n_classes)

@@ -170,9 +170,8 @@ class OnnxRuntimeBackend(Backend):
         otherwise, ``auto`` falls back to the CPU provider and says so."""
         import onnxruntime as ort
 
-        if "openvino" in self.info.refused_engines:
-            why = f"the export of {self.path.name} measured this graph on openvino below its {self.info.precision} gate"
-        else:
+        why = self._engine_refused("openvino")
+        if why is None:
             try:
                 ref = OnnxRuntimeBackend(self.path, "cpu", threads=self.threads, flush_denormals=self.flush_denormals)
                 result = parity(self, ref, reduced=self.qdq)
