@@ -9,7 +9,8 @@ the reference's own provider (the CPU), where agreement is 100 % by construction
 ============ ==========================================================================
 criterion    fails when
 ============ ==========================================================================
-trained      the export is marked UNTRAINED (seeded random weights): never fit to fly
+trained      the export's metadata marks it UNTRAINED (seeded random weights): never fit to
+             fly. Only the flag is read: the weights themselves are not judged
 agreement    mean label agreement with the CPU FP32 reference (mean of the per-frame
              agreements, as the export gate computes it) below the precision's threshold:
              99.9 % FP32, 99.5 % FP16, 99 % INT8 (the export gate's). Under TensorRT with
@@ -92,7 +93,8 @@ def judge(summary: dict, *, precision: str, primary: str, fallback: dict | None,
     "first_reason"}`` where ``--frames`` was given, else None."""
     out = [Criterion("trained", FAILED, "UNTRAINED export (seeded random weights): its maps are meaningless, never"
                      " fit to fly; export a trained checkpoint") if untrained else
-           Criterion("trained", PASSED, "trained weights (not marked UNTRAINED)")]
+           Criterion("trained", PASSED, "not marked UNTRAINED in its metadata (the weights themselves are not"
+                     " judged)")]
     held = effective_precision(precision, primary, trt_fp16)
     need = MIN_AGREEMENT[held]
     mean = summary["agreement"]["mean"]

@@ -140,3 +140,15 @@ def test_version_1_reports_still_read():
     d["report_version"] = 99
     with pytest.raises(ValueError, match="version 1 or 2"):
         CheckReport.from_dict(d)
+
+
+def test_trained_says_what_it_checked_and_what_not():
+    """The 'trained' criterion reads the UNTRAINED flag of the metadata only: a pass says so,
+    and says the weights themselves were not judged (a random-weight file without the flag
+    passes it)."""
+    passed = crits()["trained"]
+    assert passed.status == PASSED
+    assert passed.message == "not marked UNTRAINED in its metadata (the weights themselves are not judged)"
+    assert "trained weights" not in report(list(crits().values())).format()
+    assert "its metadata" in report(list(crits().values())).format()
+    assert crits(untrained=True)["trained"].status == FAILED
