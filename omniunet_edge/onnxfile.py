@@ -5,7 +5,8 @@ main graph's node names and op types (``omniunet-check``). A minimal protobuf wi
 reader: the top-level fields are walked in the file by their lengths, so reading the
 metadata skips over the weights without reading them.
 
-Field numbers from onnx.proto3: ModelProto.graph = 7, ModelProto.metadata_props = 14;
+Field numbers from onnx.proto3: ModelProto.graph = 7, ModelProto.opset_import = 8,
+ModelProto.metadata_props = 14; OperatorSetIdProto domain = 1, version = 2;
 GraphProto.node = 1; NodeProto.name = 3, NodeProto.op_type = 4; StringStringEntryProto
 key = 1, value = 2. What ran here: both readers on real exports, checked against the onnx
 package's own parse (tests/check/test_assignment.py, tests/runtime/test_engines.py).
@@ -20,7 +21,8 @@ from typing import BinaryIO
 
 from .files import FileRefused, open_regular
 
-_MODEL_GRAPH, _MODEL_METADATA = 7, 14
+_MODEL_GRAPH, _MODEL_OPSET, _MODEL_METADATA = 7, 8, 14
+_OPSET_DOMAIN, _OPSET_VERSION = 1, 2
 _GRAPH_NODE = 1
 _NODE_NAME, _NODE_OP = 3, 4
 _ENTRY_KEY, _ENTRY_VALUE = 1, 2
@@ -167,6 +169,64 @@ def metadata(path: str | Path) -> dict[str, str]:
                 value = _text(v)
         out[key] = value
     return out
+
+
+def opsets(path: str | Path) -> dict[str, int]:
+    """Operator-set domain -> version the model is stamped with (``opset_import``; the
+    default domain as ``""``).
+
+    Raises:
+        OSError, ValueError: as :func:`metadata`.
+    """
+    out: dict[str, int] = {}
+    with _open(path) as f:
+        entries = list(_top_level(f, _MODEL_OPSET))
+    for entry in entries:
+        domain, version = "", 0
+        for onum, owire, v in _fields(memoryview(entry)):
+            if owire == 2 and onum == _OPSET_DOMAIN:
+                domain = _text(v)
+            elif owire == 0 and onum == _OPSET_VERSION:
+                version = v
+        out["" if domain == "ai.onnx" else domain] = version
+    return out
+
+
+#: The kinds of :func:`foreign_format` that a PyTorch checkpoint is (torch.save writes a zip;
+#: older ones a pickle).
+CHECKPOINT_KINDS = ("a zip archive", "a Python pickle")
+#: The first bytes of files that are often given as a model by mistake, and what they are.
+_NOT_ONNX = (
+    (b"\x89PNG\r\n\x1a\n", "a PNG image"),
+    (b"\xff\xd8\xff", "a JPEG image"),
+    (b"II*\x00", "a TIFF image"),
+    (b"MM\x00*", "a TIFF image"),
+    (b"PK\x03\x04", CHECKPOINT_KINDS[0]),
+    (b"\x80\x02", CHECKPOINT_KINDS[1]),
+    (b"\x80\x03", CHECKPOINT_KINDS[1]),
+    (b"\x80\x04", CHECKPOINT_KINDS[1]),
+    (b"\x80\x05", CHECKPOINT_KINDS[1]),
+    (b"\x1f\x8b", "a gzip file"),
+    (b"\x89HDF", "an HDF5 file (a Keras model?)"),
+    (b"\x93NUMPY", "a NumPy array file"),
+    (b"#ROSBAG", "a ROS 1 bag"),
+    (b"SQLite format 3\x00", "an SQLite database (a ROS 2 bag's .db3?)"),
+    (b"\x89MCAP", "an MCAP file (a ROS 2 bag)"),
+    (b"{", "a JSON file"),
+)
+
+
+def foreign_format(path: str | Path) -> str | None:
+    """What the file is by its first bytes, where it is a kind of file that is no ONNX model
+    ("a PNG image"); None otherwise (an ONNX file, or one this cannot name). An ONNX model's
+    first bytes are a protobuf field key (ir_version), which none of these signatures is.
+
+    Raises:
+        OSError: as :func:`metadata`.
+    """
+    with _open(path) as f:
+        head = f.read(16)
+    return next((what for magic, what in _NOT_ONNX if head.startswith(magic)), None)
 
 
 def is_qdq(path: str | Path) -> bool:

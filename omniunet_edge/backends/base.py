@@ -23,6 +23,7 @@ from .. import contract
 from ..checks import output_fault
 from ..contract import ModelInfo
 from ..errors import InputError, ModelError, OmniUnetError, ProviderError, one_line
+from ..onnxfile import CHECKPOINT_KINDS, foreign_format, metadata
 
 log = logging.getLogger(__name__)
 
@@ -51,6 +52,44 @@ def checked_path(model_path: object) -> Path:
     if not is_file:
         raise ModelError(f"model path {path} is not a regular file")
     return path
+
+
+def checkpoint_hint(path: Path) -> str:
+    """Where a model file is a PyTorch checkpoint (a zip or a pickle, or named like one),
+    what to do with it; "" otherwise."""
+    if _format(path) in CHECKPOINT_KINDS or path.suffix.lower() in (".pt", ".pth", ".ckpt"):
+        return (f" ({path.name} looks like a PyTorch checkpoint, not an exported model: make one with"
+                f" `omniunet-export {path} -o {path.with_suffix('.onnx').name}`)")
+    return ""
+
+
+def _format(path: Path) -> str | None:
+    try:
+        return foreign_format(path)
+    except OSError:
+        return None
+
+
+def refuse_foreign(path: Path) -> None:
+    """Refuse, in one line and before any engine parses the graph, a file of another kind (a
+    PNG, a checkpoint: by its first bytes) and an ONNX file whose metadata says it is no
+    OmniUnet export of this runtime's contract (a foreign model, a too-new contract): the
+    engine's own refusal of such a file is its raw text (ONNX Runtime's for a model stamped
+    with an opset newer than its own). Metadata that cannot be walked (a truncated or corrupt
+    file) is left to the engine's load, which says what is wrong with the file.
+
+    Raises:
+        ModelError: as :meth:`ModelInfo.from_metadata`, or the file is of another kind.
+    """
+    kind = _format(path)
+    if kind is not None:
+        raise ModelError(f"model file {path} is {kind}, not an ONNX model"
+                         + (checkpoint_hint(path) or ": give the .onnx file that omniunet-export wrote"))
+    try:
+        meta = metadata(path)
+    except (OSError, ValueError):
+        return
+    ModelInfo.from_metadata(meta)
 
 
 def check_device(device: object) -> str:

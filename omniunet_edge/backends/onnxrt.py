@@ -28,10 +28,10 @@ from numpy.typing import NDArray
 
 from .. import fpenv
 from ..checks import MAX_THREADS, check_count, check_flag, check_instance
-from ..contract import ModelInfo, sha256_file
+from ..contract import DEFAULT_OPSET, ModelInfo, sha256_file
 from ..engines import BuildRecord, PrebuiltEngine, build_watch, choose_model_file, ep_context_options, read_metadata
 from ..errors import ModelError, OmniUnetError, ProviderError, one_line
-from ..onnxfile import is_qdq
+from ..onnxfile import is_qdq, opsets
 from ..providers import (
     CPU,
     CUDA,
@@ -51,7 +51,7 @@ from ..providers import (
     tensorrt_options,
     tensorrt_version,
 )
-from .base import Backend, check_device, checked_path
+from .base import Backend, check_device, checked_path, checkpoint_hint, refuse_foreign
 from .parity import parity
 
 log = logging.getLogger(__name__)
@@ -105,6 +105,7 @@ class OnnxRuntimeBackend(Backend):
         check_instance("openvino", openvino, OpenVINOConfig)
         flush_denormals = check_flag("flush_denormals", flush_denormals)
         self.path = path = checked_path(model_path)
+        refuse_foreign(path)
         self.providers_requested = resolve_providers(device, available_providers())
         so = ort.SessionOptions()
         self.threads = threads = threads or physical_cores()
@@ -131,8 +132,11 @@ class OnnxRuntimeBackend(Backend):
                     self._session = ort.InferenceSession(str(load), so, providers=provider_args,
                                                          disabled_optimizers=disabled)
             except Exception as exc:  # onnxruntime raises its own unrelated exception types
-                raise ModelError(one_line(f"cannot load model {load}: {type(exc).__name__}: {exc}"
-                                          + (_checkpoint_hint(path) or _corrupt_hint(exc)))) from None
+                too_new = _opset_refused(path, exc)
+                if too_new:  # ONNX Runtime's own text of it runs to a page
+                    raise ModelError(f"cannot load model {load}: {too_new}") from None
+                hint = checkpoint_hint(path) or _corrupt_hint(exc)
+                raise ModelError(one_line(f"cannot load model {load}: {type(exc).__name__}: {exc}{hint}")) from None
         self._check_provider_created(device)
         log.info("session for %s ready in %.1f s", path.name, time.perf_counter() - t0)
         meta = self._session.get_modelmeta().custom_metadata_map
@@ -258,20 +262,19 @@ ModelSession = OnnxRuntimeBackend
 
 
 #: How PyTorch checkpoints begin: a zip archive (torch.save since 1.6) or a raw pickle.
-_CHECKPOINT_MAGIC = (b"PK\x03\x04", b"\x80\x02", b"\x80\x03", b"\x80\x04", b"\x80\x05")
+def _opset_refused(path: Path, exc: Exception) -> str:
+    """Where ONNX Runtime refused the graph's opset, which opset the file carries and what to
+    do; "" otherwise."""
+    import onnxruntime as ort
 
-
-def _checkpoint_hint(path: Path) -> str:
-    """Where a model file is a PyTorch checkpoint, what to do with it."""
-    try:
-        with path.open("rb") as f:
-            head = f.read(4)
-    except OSError:
+    if "opset" not in str(exc).lower():
         return ""
-    if head.startswith(_CHECKPOINT_MAGIC) or path.suffix.lower() in (".pt", ".pth", ".ckpt"):
-        return (f" ({path.name} looks like a PyTorch checkpoint, not an exported model: make one with"
-                f" `omniunet-export {path} -o {path.with_suffix('.onnx').name}`)")
-    return ""
+    try:
+        stamped = opsets(path).get("")
+    except (OSError, ValueError):
+        return ""
+    return (f"the graph is stamped with ONNX opset {stamped}, which onnxruntime {ort.__version__} does not"
+            f" support: export it again with omniunet-export --opset {DEFAULT_OPSET}, or upgrade onnxruntime")
 
 
 def _corrupt_hint(exc: Exception) -> str:

@@ -50,7 +50,7 @@ from ..engines import read_metadata
 from ..errors import ModelError, OmniUnetError, ProviderError, one_line
 from ..onnxfile import is_qdq
 from ..providers import OPENVINO_PRECISIONS, OpenVINOConfig, physical_cores
-from .base import Backend, check_device, checked_path
+from .base import Backend, check_device, checked_path, refuse_foreign
 from .parity import Parity, parity
 
 log = logging.getLogger(__name__)
@@ -201,6 +201,7 @@ class OpenVINOBackend(Backend):
         check_instance("openvino", openvino, OpenVINOConfig)
         self.flush_denormals = check_flag("flush_denormals", flush_denormals)
         self.path = checked_path(model_path)
+        refuse_foreign(self.path)
         if device not in ("auto", "cpu"):
             raise ProviderError(f"backend 'openvino' runs on OpenVINO's own device (OpenVINOConfig.device_type);"
                                 f" device must be 'auto' or 'cpu', got {device!r}")

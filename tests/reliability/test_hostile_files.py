@@ -73,12 +73,51 @@ def test_garbage_empty_and_directory(tmp_path):
     refused(ModelError, Segmenter, tmp_path / "dir.onnx", device="cpu", match="not a regular file")
 
 
-def test_not_an_omniunet_export(tmp_path):
+def _relu_model(opset: int) -> onnx.ModelProto:
+    """A foreign one-node model stamped with ``opset`` (never the onnx package's default, which
+    moves with its releases: onnx 1.24 stamps 29, newer than onnxruntime 1.32 loads)."""
     x = onnx.helper.make_tensor_value_info("x", onnx.TensorProto.FLOAT, [1])
     y = onnx.helper.make_tensor_value_info("y", onnx.TensorProto.FLOAT, [1])
     g = onnx.helper.make_graph([onnx.helper.make_node("Relu", ["x"], ["y"])], "g", [x], [y])
-    onnx.save(onnx.helper.make_model(g), tmp_path / "relu.onnx")
-    refused(ModelError, Segmenter, tmp_path / "relu.onnx", device="cpu", match="not an OmniUnet export")
+    return onnx.helper.make_model(g, opset_imports=[onnx.helper.make_opsetid("", opset)], ir_version=8)
+
+
+@pytest.mark.parametrize("opset", [13, 29, 99])
+@pytest.mark.parametrize("backend", ["onnxruntime", "openvino"])
+def test_not_an_omniunet_export(tmp_path, opset, backend):
+    """A foreign model is refused from its metadata, before an engine parses the graph: the
+    same line whether the engine could load its opset (13) or not (29, 99)."""
+    if backend == "openvino":
+        pytest.importorskip("openvino")
+    onnx.save(_relu_model(opset), tmp_path / "relu.onnx")
+    msg = refused(ModelError, Segmenter, tmp_path / "relu.onnx", device="cpu", backend=backend,
+                  match="not an OmniUnet export")
+    assert msg.startswith("not an OmniUnet export: metadata lacks omniunet.contract_version"), msg
+
+
+def test_an_export_stamped_with_a_too_new_opset(tmp_path, small_proto):
+    """An OmniUnet export whose graph claims an opset onnxruntime does not load: one line that
+    names the opset and what to do, not ONNX Runtime's page of text."""
+    m = onnx.ModelProto()
+    m.CopyFrom(small_proto)
+    for o in m.opset_import:
+        if o.domain in ("", "ai.onnx"):
+            o.version = 99
+    onnx.save(m, tmp_path / "new.onnx")
+    msg = refused(ModelError, Segmenter, tmp_path / "new.onnx", device="cpu")
+    assert "stamped with ONNX opset 99" in msg and f"--opset {contract.DEFAULT_OPSET}" in msg, msg
+
+
+@pytest.mark.parametrize("head, kind", [
+    (b"\x89PNG\r\n\x1a\n", "a PNG image"), (b"\xff\xd8\xff\xe0", "a JPEG image"),
+    (b"\x93NUMPY\x01\x00", "a NumPy array file"), (b"SQLite format 3\x00", "an SQLite database"),
+])
+def test_a_file_of_another_kind_given_as_the_model(tmp_path, head, kind):
+    path = tmp_path / "model.onnx"
+    path.write_bytes(head + os.urandom(2048))
+    msg = refused(ModelError, Segmenter, path, device="cpu")
+    assert msg.startswith(f"model file {path} is {kind}"), msg
+    assert "not an ONNX model" in msg and "truncated or corrupt" not in msg
 
 
 def test_future_contract_version(tmp_path, small_proto):

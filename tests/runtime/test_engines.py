@@ -122,6 +122,18 @@ def test_read_metadata_without_loading_the_graph(small_onnx, tmp_path):
         read_metadata(tmp_path / "cut.onnx")
 
 
+def test_opsets_read_without_the_onnx_package(small_onnx, tmp_path):
+    """onnxfile's opset reader agrees with onnx's own parse, and foreign_format names no
+    real export."""
+    from omniunet_edge.onnxfile import foreign_format, opsets
+
+    m = onnx.load(str(small_onnx), load_external_data=False)
+    assert opsets(small_onnx) == {("" if o.domain == "ai.onnx" else o.domain): o.version for o in m.opset_import}
+    assert opsets(small_onnx)[""] == contract.DEFAULT_OPSET and foreign_format(small_onnx) is None
+    (tmp_path / "p.png").write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(32))
+    assert foreign_format(tmp_path / "p.png") == "a PNG image"
+
+
 def test_tensorrt_plan_on_a_real_file(small_onnx, tmp_path, caplog):
     """The decision a TensorRT session is built from, on this CPU: options by precision,
     the prebuilt EP-context model when valid, the source file when stale."""

@@ -205,7 +205,7 @@ def test_foreign_model_and_wrong_contract(tmp_path, small_onnx):
     x = onnx.helper.make_tensor_value_info("x", onnx.TensorProto.FLOAT, [1])
     y = onnx.helper.make_tensor_value_info("y", onnx.TensorProto.FLOAT, [1])
     g = onnx.helper.make_graph([onnx.helper.make_node("Identity", ["x"], ["y"])], "g", [x], [y])
-    onnx.save(onnx.helper.make_model(g), tmp_path / "foreign.onnx")
+    onnx.save(onnx.helper.make_model(g, opset_imports=[onnx.helper.make_opsetid("", 17)]), tmp_path / "foreign.onnx")
     with pytest.raises(ModelError, match="not an OmniUnet export"):
         Segmenter(tmp_path / "foreign.onnx")
     m = onnx.load(str(small_onnx))
