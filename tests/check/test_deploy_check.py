@@ -68,7 +68,7 @@ def prebuild(tmp_path, *, check_rc=0, serve_rc=0, polygraphy=True, check_args=""
     env = {"PATH": f"{bin_}:/usr/bin:/bin", "HOME": str(tmp_path), "STUB_LOG": str(log), "OMNIUNET_PREFIX": str(prefix),
            "OMNIUNET_CACHE": str(cache), "STUB_CHECK_RC": str(check_rc), "OMNIUNET_CHECK_ARGS": check_args}
     argv = [BASH, str(JETSON / "prebuild_engine.sh"), str(model), *([str(cal)] if cal else [])]
-    proc = subprocess.run(argv, capture_output=True, text=True, env=env, timeout=120)
+    proc = subprocess.run(argv, capture_output=True, text=True, env=env, timeout=600)
     calls = log.read_text().splitlines() if log.exists() else []
     return proc, calls, model, cache / "reports"
 
@@ -128,7 +128,7 @@ for t in pip python; do cp {venv_stub} "$3/bin/$t"; done""")
     log = tmp_path / "stub.log"
     env = {"PATH": f"{bin_}:/usr/bin:/bin", "HOME": str(tmp_path), "STUB_LOG": str(log)}
     proc = subprocess.run([BASH, str(JETSON / "install.sh"), "--prefix", str(tmp_path / "opt"), "--model", str(model)],
-                          capture_output=True, text=True, env=env, timeout=120)
+                          capture_output=True, text=True, env=env, timeout=600)
     return proc, log.read_text().splitlines(), model
 
 

@@ -63,22 +63,40 @@ def test_a_failed_export_is_one_line_naming_the_command(cache_dir, capfd):
 
 def test_an_interrupted_export_leaves_no_partial_file(cache_dir):
     """Ctrl-C while the child exports: the child is stopped with SIGTERM and removes its
-    .partial file (hundreds of MB in the cache otherwise); the interruption goes on up."""
+    .partial file (hundreds of MB in the cache otherwise); the interruption goes on up.
+
+    No clock decides: the signal goes as soon as the child's .partial file is seen. Should a
+    loaded machine finish the export between two looks (no .partial ever seen), the model is
+    removed and the export tried again, up to three times."""
     path = cache.untrained_model_path(64, 96)
+    for _attempt in range(3):
+        finished, sent = threading.Event(), threading.Event()
 
-    def interrupt_once_writing() -> None:
-        deadline = time.monotonic() + 240
-        while time.monotonic() < deadline and not list(path.parent.glob(".*.partial")):
-            time.sleep(0.05)
-        os.kill(os.getpid(), signal.SIGINT)
+        def interrupt_once_writing() -> None:
+            while not finished.is_set():
+                if list(path.parent.glob(".*.partial")):
+                    os.kill(os.getpid(), signal.SIGINT)
+                    sent.set()
+                    return
+                time.sleep(0.005)
 
-    t = threading.Thread(target=interrupt_once_writing, daemon=True)
-    t.start()
-    with pytest.raises(KeyboardInterrupt):
-        common.default_model(64, 96)
-        time.sleep(30)  # the export finished before the signal came: wait for it here
-    t.join()
-    assert not path.exists() and list(path.parent.iterdir()) == []
+        t = threading.Thread(target=interrupt_once_writing, daemon=True)
+        t.start()
+        try:
+            common.default_model(64, 96)
+            finished.set()
+            t.join()
+            if sent.is_set():  # the signal came as the export ended: it is delivered here
+                for _ in range(6000):
+                    time.sleep(0.1)
+        except KeyboardInterrupt:
+            t.join()
+            assert sent.is_set()
+            if not path.exists():  # interrupted while writing: nothing left behind
+                assert list(path.parent.iterdir()) == []
+                return
+        path.unlink()  # the export ended before the signal: again
+    pytest.fail("three exports ended before their .partial file was seen")
 
 
 def test_the_export_command_makes_the_cached_model(cache_dir):

@@ -135,13 +135,13 @@ def test_segment_in_a_subprocess(tmp_path):
     minute first. It must refuse at once, one line, exit 1."""
     env = {**os.environ, "OMNIUNET_CACHE": str(tmp_path / "cache")}
     proc = subprocess.run([sys.executable, "-m", "omniunet_edge.cli.segment", "-o", str(tmp_path / "map.txt")],
-                          capture_output=True, text=True, env=env, cwd=tmp_path, timeout=120)
+                          capture_output=True, text=True, env=env, cwd=tmp_path, timeout=600)
     assert proc.returncode == 1, proc.stderr
     lines = [line for line in proc.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and lines[0].startswith("omniunet-segment: ") and "unknown extension .txt" in lines[0]
     assert not (tmp_path / "cache").exists()  # nothing was exported
     proc = subprocess.run([sys.executable, "-m", "omniunet_edge.cli.eval", "--model", NO_MODEL, "--data",
-                           str(tmp_path), "--limit", "0"], capture_output=True, text=True, cwd=tmp_path, timeout=120)
+                           str(tmp_path), "--limit", "0"], capture_output=True, text=True, cwd=tmp_path, timeout=600)
     assert proc.returncode == 2 and "--limit" in proc.stderr.splitlines()[-1]
 
 

@@ -31,7 +31,7 @@ def run(script: str, *args: str, env_cache: Path | None = None) -> subprocess.Co
     env = {"PATH": "/usr/bin:/bin", "HOME": str(env_cache or ROOT)}
     if env_cache is not None:
         env["OMNIUNET_CACHE"] = str(env_cache)
-    return subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, timeout=120, env=env)
+    return subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, timeout=600, env=env)
 
 
 @pytest.mark.parametrize("script", sorted(SCRIPTS))

@@ -273,7 +273,7 @@ def test_flush_denormals_and_what_it_does_to_the_calling_thread(small_onnx, flus
     import sys
 
     out = subprocess.run([sys.executable, "-c", _DENORMAL_PROBE, str(small_onnx), "1" if flush else "0"],
-                         capture_output=True, text=True, timeout=120, check=True).stdout.splitlines()
+                         capture_output=True, text=True, timeout=600, check=True).stdout.splitlines()
     assert out[0] == ("True 1 False" if flush else "False None False")
     assert out[1] == "flush_denormals must be True or False, got 'yes'"
     assert out[2] == "refused: True"

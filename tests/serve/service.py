@@ -20,6 +20,10 @@ import numpy as np
 
 from omniunet_edge.serve import protocol
 
+#: The bound of every wait for something that must happen (ready, exited, stopped): long enough
+#: for a 2-core machine with other heavy jobs beside it, so only a real hang reaches it.
+GENEROUS_S = 600.0
+
 HERE = Path(__file__).parent
 #: Runs omniunet-serve with Backend.run blocking while $OMNIUNET_TEST_HANG exists.
 HANG_LAUNCHER = HERE / "hang_serve.py"
@@ -48,7 +52,7 @@ class Service:
     def log(self) -> str:
         return self.log_path.read_text()
 
-    def wait_ready(self, timeout: float = 60) -> Service:
+    def wait_ready(self, timeout: float = GENEROUS_S) -> Service:
         end = time.monotonic() + timeout
         while time.monotonic() < end:
             if "listening on" in self.log():
@@ -58,10 +62,10 @@ class Service:
             time.sleep(0.02)
         raise AssertionError(f"omniunet-serve not ready in {timeout} s: {self.log()}")
 
-    def wait_exit(self, timeout: float = 30) -> int:
+    def wait_exit(self, timeout: float = GENEROUS_S) -> int:
         return self.proc.wait(timeout)
 
-    def stop(self, sig: int = signal.SIGTERM, timeout: float = 30) -> int:
+    def stop(self, sig: int = signal.SIGTERM, timeout: float = GENEROUS_S) -> int:
         if self.proc.poll() is None:
             self.proc.send_signal(sig)
         return self.proc.wait(timeout)

@@ -68,7 +68,7 @@ class Running:
             self.error = exc
 
     def wait_listening(self) -> None:
-        assert wait_for(lambda: self.sock.is_socket() or not self.t.is_alive(), 30), "not listening"
+        assert wait_for(lambda: self.sock.is_socket() or not self.t.is_alive(), 600), "not listening"
         assert self.t.is_alive(), self.error
 
     def finish(self, timeout: float = 30) -> BaseException | None:

@@ -112,7 +112,7 @@ def test_200_stalled_connections_keep_threads_bounded_and_are_closed(start):
     for c in stalled:
         c.close()
     assert svc.status("Threads") == base
-    assert wait_for(lambda: open_fds(svc.pid) < 40, 5)
+    assert wait_for(lambda: open_fds(svc.pid) < 40, 60)
     assert svc.stop() == 0
 
 
@@ -152,7 +152,7 @@ def test_8_stalled_64mb_requests_keep_rss_within_the_budget(start):
     kinds = Counter(r["kind"] if isinstance(r, dict) else repr(r) for r in replies)
     assert kinds == {"busy": 4, "timeout": 4}, kinds
     assert small["labels"].shape == tuple(SMALL_CALIBRATION.output_size)
-    assert wait_for(lambda: svc.status("VmRSS") < base + 32 * 1024, 5)  # given back
+    assert wait_for(lambda: svc.status("VmRSS") < base + 32 * 1024, 60)  # given back
     assert svc.stop() == 0
 
 

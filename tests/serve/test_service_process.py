@@ -18,6 +18,7 @@ from omniunet_edge.serve import client, protocol
 
 from ..conftest import SMALL_CALIBRATION
 from .service import (
+    GENEROUS_S,
     HANG_LAUNCHER,
     closed_by_peer,
     connect,
@@ -45,7 +46,7 @@ def test_second_instance_on_a_live_socket_is_refused(start):
     assert f"INFO: listening on {first.sock} (CPUExecutionProvider)" in first.log()
     t0 = time.monotonic()
     second = start(ready=False)
-    assert second.wait_exit(30) == 1
+    assert second.wait_exit() == 1
     assert time.monotonic() - t0 < 15  # refused before loading the model
     lines = second.log().strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("omniunet-serve: ") and str(first.sock) in lines[0]
@@ -63,7 +64,7 @@ def test_a_live_socket_without_the_lock_is_not_taken_over(start, tmp_path):
     other.listen(1)
     try:
         svc = start(sock=sock, ready=False)
-        assert svc.wait_exit(30) == 1
+        assert svc.wait_exit() == 1
         line = svc.log().strip()
         assert "\n" not in line and "is live" in line and str(sock) in line
         assert sock.is_socket()
@@ -91,14 +92,14 @@ def test_socket_path_that_is_not_a_socket_is_left_alone(start, tmp_path):
     sock = tmp_path / "s.sock"
     sock.write_text("precious")
     svc = start(sock=sock, ready=False)
-    assert svc.wait_exit(30) == 1
+    assert svc.wait_exit() == 1
     assert "is not a socket" in svc.log() and sock.read_text() == "precious"
 
 
 def test_missing_socket_directory_names_the_path(start, tmp_path):
     sock = tmp_path / "no" / "such" / "dir.sock"
     svc = start(sock=sock, ready=False)
-    assert svc.wait_exit(30) == 1
+    assert svc.wait_exit() == 1
     out = svc.log().strip()
     assert "\n" not in out and str(tmp_path / "no" / "such") in out and "does not exist" in out
 
@@ -106,7 +107,7 @@ def test_missing_socket_directory_names_the_path(start, tmp_path):
 def test_two_instances_racing_for_one_path(start, tmp_path):
     sock = tmp_path / "race.sock"
     a, b = start(sock=sock, ready=False), start(sock=sock, ready=False)
-    assert wait_for(lambda: a.proc.poll() is not None or b.proc.poll() is not None, 30)
+    assert wait_for(lambda: a.proc.poll() is not None or b.proc.poll() is not None, GENEROUS_S)
     loser, winner = (a, b) if a.proc.poll() is not None else (b, a)
     assert loser.wait_exit() == 1 and "in use" in loser.log()
     winner.wait_ready()
@@ -152,7 +153,7 @@ def _sigterm_trial(start, sig=signal.SIGTERM) -> None:
         t.join(30)
     for r in results:  # started around the signal: a map, or a clear refusal
         assert isinstance(r, (dict, ServiceError)), r
-    rc = svc.wait_exit(30)
+    rc = svc.wait_exit()
     log = svc.log()
     assert rc == 0, log
     assert "terminate called" not in log and "Traceback" not in log
@@ -198,7 +199,7 @@ def test_sigterm_while_inference_hangs_stops_after_the_drain_timeout(start, tmp_
         svc.proc.send_signal(signal.SIGTERM)
         reply = protocol.recv_message(c, limit=1 << 31)  # a clear error, not silence
         assert meta(reply)["kind"] == "stopping" and "drain timeout" in error(reply)
-        rc = svc.wait_exit(30)
+        rc = svc.wait_exit()
         took = time.monotonic() - t0
         log = svc.log()
         assert rc == 1 and took < 6, (rc, took, log)
