@@ -30,7 +30,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .errors import ModelError, one_line
+from .errors import ModelError, one_line, quoted
 
 CONTRACT_VERSION = 1
 PRODUCER_NAME = "omniunet-export"
@@ -213,7 +213,7 @@ def parse_class_file(path: str | Path) -> tuple[TerrainClass, ...]:
 def _crop(cols: object) -> tuple[int, int]:
     if (not isinstance(cols, list) or len(cols) != 2
             or any(isinstance(v, bool) or not isinstance(v, int) for v in cols)):
-        raise ValueError(f"registration crop columns must be two integers or null, got {cols!r}")
+        raise ValueError(f"{KEY_REGISTRATION_CROP} columns must be two integers or null, got {quoted(cols)}")
     return cols[0], cols[1]
 
 
@@ -296,12 +296,12 @@ class ModelInfo:
         if missing:
             raise ModelError(
                 f"not an OmniUnet export: metadata lacks {', '.join(missing)}"
-                f" (has {sorted(meta) or 'no metadata'})"
+                f" (has {quoted(sorted(meta)) if meta else 'no metadata'})"
             )
         try:
             version = int(meta[KEY_CONTRACT])
         except (TypeError, ValueError):
-            raise ModelError(f"contract version must be an integer, got {meta[KEY_CONTRACT]!r}") from None
+            raise ModelError(f"metadata {KEY_CONTRACT} must be an integer, got {quoted(meta[KEY_CONTRACT])}") from None
         if version != CONTRACT_VERSION:
             raise ModelError(
                 f"model uses OmniUnet contract version {version}; this runtime reads version"
@@ -328,7 +328,7 @@ class ModelInfo:
                 refused_engines=tuple(str(e) for e in json.loads(meta.get(KEY_REFUSED_ENGINES, "[]"))),
             )
             if meta[KEY_UNTRAINED] not in ("true", "false"):
-                raise ValueError(f"{KEY_UNTRAINED} must be 'true' or 'false', got {meta[KEY_UNTRAINED]!r}")
+                raise ValueError(f"{KEY_UNTRAINED} must be 'true' or 'false', got {quoted(meta[KEY_UNTRAINED])}")
         except (ValueError, KeyError, TypeError, IndexError, OverflowError, RecursionError, AttributeError) as exc:
             raise ModelError(one_line(f"malformed OmniUnet metadata: {type(exc).__name__}: {exc}")) from None
         info.validate()
@@ -341,17 +341,17 @@ class ModelInfo:
             ModelError: an impossible size, class table, normalisation or modality list.
         """
         if not (1 <= self.height <= 16384 and 1 <= self.width <= 16384):
-            raise ModelError(f"metadata input size must be 1..16384 pixels a side, got {self.height}x{self.width}")
+            raise ModelError(f"metadata input size must be 1..16384 pixels a side, got {quoted(self.height)}x{quoted(self.width)}")
         if not 1 <= self.n_classes <= 256:
             raise ModelError(f"metadata must list 1..256 classes (labels are uint8), got {self.n_classes}")
         for i, c in enumerate(self.classes):
             if c.index != i:
-                raise ModelError(f"metadata class indices must be 0..{self.n_classes - 1} in order, got {c.index} at {i}")
+                raise ModelError(f"metadata class indices must be 0..{self.n_classes - 1} in order, got {quoted(c.index)} at {i}")
             if len(c.color) != 3 or not all(0 <= v <= 255 for v in c.color):
-                raise ModelError(f"metadata class {i} colour must be 3 values 0..255, got {c.color}")
+                raise ModelError(f"metadata class {i} colour must be 3 values 0..255, got {quoted(c.color)}")
             if c.cost is not None and (isinstance(c.cost, bool) or not isinstance(c.cost, (int, float))
                                        or not math.isfinite(c.cost)):
-                raise ModelError(f"metadata class {i} cost must be a finite number or null, got {c.cost!r}")
+                raise ModelError(f"metadata class {i} cost must be a finite number or null, got {quoted(c.cost)}")
         n = self.normalisation
         for name, (lo, hi) in (("depth", n.depth_clamp), ("thermal", n.thermal_clamp)):
             if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
@@ -360,13 +360,13 @@ class ModelInfo:
             raise ModelError(f"metadata rgb_scale must be a positive number, got {n.rgb_scale}")
         unknown = [m for m in self.modalities if m not in MODALITIES]
         if unknown or "rgb" not in self.modalities or len(set(self.modalities)) != len(self.modalities):
-            raise ModelError(f"metadata modalities must include 'rgb' and be among {MODALITIES}, got {list(self.modalities)}")
+            raise ModelError(f"metadata {KEY_MODALITIES} must include 'rgb' and be among {MODALITIES}, got {quoted(list(self.modalities))}")
         if self.crop is not None and not (0 <= self.crop[0] < self.crop[1] and self.crop[1] - self.crop[0] == self.width):
-            raise ModelError(f"metadata registration crop {list(self.crop)} does not keep {self.width} columns"
+            raise ModelError(f"metadata registration crop {quoted(list(self.crop))} does not keep {self.width} columns"
                              f" (the model's input width)")
         if self.precision not in PRECISIONS:
-            raise ModelError(f"metadata precision must be one of {PRECISIONS}, got {self.precision!r}")
+            raise ModelError(f"metadata {KEY_PRECISION} must be one of {PRECISIONS}, got {quoted(self.precision)}")
         unknown = [e for e in self.refused_engines if e not in ENGINES]
         if unknown:
-            raise ModelError(f"metadata {KEY_REFUSED_ENGINES} names unknown engines {unknown}; known: {list(ENGINES)}")
+            raise ModelError(f"metadata {KEY_REFUSED_ENGINES} names unknown engines {quoted(unknown)}; known: {list(ENGINES)}")
 

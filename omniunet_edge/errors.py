@@ -41,6 +41,18 @@ class ServiceError(OmniUnetError):
     refused, timed out, closed mid-reply, busy, stopping; or its socket is taken."""
 
 
+#: Characters of a file's value an error message quotes (:func:`quoted`).
+QUOTE_LIMIT = 200
+
+
+def quoted(value: object, limit: int = QUOTE_LIMIT) -> str:
+    """``repr(value)`` for an error message, at most ``limit`` characters of it followed by
+    "... (N chars)" where longer: a value read from a file (10 MB of metadata) is quoted
+    through this, so a refusal stays one short line."""
+    text = repr(value)
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} chars)"
+
+
 def one_line(text: str, limit: int = 500) -> str:
     """An error reason on one line (whitespace runs collapsed), at most ``limit`` characters."""
     flat = " ".join(str(text).split())

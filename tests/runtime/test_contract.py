@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import re
 import subprocess
 import sys
@@ -88,6 +89,40 @@ def test_refused_engines_round_trip_and_are_checked():
                       ("5", "malformed OmniUnet metadata: TypeError"), ("[", "malformed OmniUnet metadata")):
         with pytest.raises(ModelError, match=re.escape(what)):
             ModelInfo.from_metadata(_info().to_metadata() | {contract.KEY_REFUSED_ENGINES: bad})
+
+
+_HUGE = "x" * 10_000_000
+
+
+@pytest.mark.parametrize("key,value", [
+    (contract.KEY_REFUSED_ENGINES, json.dumps([_HUGE])),
+    (contract.KEY_REFUSED_ENGINES, json.dumps(["tensorrt"] * 1_000_000)),
+    (contract.KEY_PRECISION, _HUGE),
+    (contract.KEY_CONTRACT, _HUGE),
+    (contract.KEY_UNTRAINED, _HUGE),
+    (contract.KEY_MODALITIES, json.dumps(["rgb", _HUGE])),
+    (contract.KEY_REGISTRATION_CROP, json.dumps({"columns": [_HUGE, 1]})),
+    (_HUGE, "1"),  # a foreign file's own key, quoted where the contract's keys are missing
+])
+def test_a_huge_metadata_value_gives_a_short_message(key, value):
+    """10 MB in one metadata entry: the refusal quotes at most 200 characters of it (and says
+    how long it was), still names what is wrong, on one line under 1 KB."""
+    meta = _info().to_metadata() | {key: value}
+    if key == _HUGE:
+        meta = {key: value}
+    with pytest.raises(ModelError) as err:
+        ModelInfo.from_metadata(meta)
+    msg = str(err.value)
+    assert len(msg) < 1024 and "\n" not in msg, msg[:2000]
+    assert (key if key != _HUGE else "not an OmniUnet export") in msg
+    assert re.search(r"\.\.\. \(\d+ chars\)", msg), msg
+
+
+def test_quoted_bounds_a_value():
+    from omniunet_edge.errors import quoted
+
+    assert quoted("ab") == "'ab'" and quoted([1, 2]) == "[1, 2]"
+    assert quoted("x" * 1000) == "'" + "x" * 199 + "... (1002 chars)"
 
 
 def test_one_owner_of_the_agreement_targets():
