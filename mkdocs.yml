@@ -1,5 +1,5 @@
 # The docs site: `.venv/bin/mkdocs build --strict` (tests/test_docs.py runs it), or
-# `.venv/bin/mkdocs serve` to browse it. Needs the `docs` extra (pip install -e '.[docs]').
+# `.venv/bin/mkdocs serve` to browse it. Needs the `docs` extra (scripts/setup installs it).
 site_name: omniunet-edge
 site_description: The OmniUnet terrain-segmentation runtime for planetary rovers
 docs_dir: docs
