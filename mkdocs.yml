@@ -36,8 +36,8 @@ plugins:
           options:
             docstring_style: google
             docstring_options:
-              # Segmenter's "tensorrt, cuda, openvino:" documents three parameters in one entry
-              warn_unknown_params: false
+              # omniunet_edge.serve.client.request documents rgb, depth and thermal, which carry
+              # no annotation (any array); the text says what each takes
               warn_missing_types: false
             show_source: false
             show_root_heading: true

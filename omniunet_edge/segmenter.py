@@ -99,8 +99,10 @@ class Segmenter:
             finite number > 0.
         bgr: colour frames arrive as OpenCV B, G, R (True or False).
         threads: CPU intra-op threads, an integer 1..1024; default the physical cores.
-        tensorrt, cuda, openvino: provider settings (``TensorRTConfig``, ``CUDAConfig``,
-            ``OpenVINOConfig``; the latter also the OpenVINO backend's, with its precision).
+        tensorrt: TensorRT provider settings (``TensorRTConfig``).
+        cuda: CUDA provider settings (``CUDAConfig``).
+        openvino: OpenVINO settings (``OpenVINOConfig``): ONNX Runtime's OpenVINO provider's,
+            and the OpenVINO backend's, with its precision.
         flush_denormals: the model's CPU threads flush denormal floats to zero (see
             :class:`~omniunet_edge.backends.onnxrt.OnnxRuntimeBackend`: 1.9x faster FP32 on small weights,
             labels unchanged). Off by default: ONNX Runtime sets the mode on the creating

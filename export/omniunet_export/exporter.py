@@ -227,8 +227,9 @@ def export_onnx(
             None together with ``untrained=True``.
         out_path: where the ``.onnx`` file goes. It is written atomically: a failed export
             or verification leaves no file there.
-        height, width: the fixed input size, (720, 900) in the published setting. Where
-            a built-in rig (MaRTA, or the small test rig) crops frames to this size, its
+        height: the fixed input height, 720 in the published setting.
+        width: the fixed input width, 900 in the published setting. Where a built-in rig
+            (MaRTA, or the small test rig) crops frames to ``height`` x ``width``, its
             registration crop is recorded in the metadata and the runtime refuses a
             calibration with another crop; at other sizes no crop is recorded.
         classes: class table; a path in the published ``index name r g b [cost]`` format,
