@@ -108,38 +108,49 @@ def collect(records: list[tuple[str, BenchRecord]], rows: list[tuple[str, dict]]
     return host, points, target
 
 
+#: matplotlib's filled markers, one variant each: a marker means one variant, and nothing else
+#: (weight sets are colours, drawn in the legend as patches; refused points are hollow).
+MARKERS = ("o", "s", "^", "D", "v", "P", "X", "*", "<", ">", "h", "p", "8", "d", "H")
+
+
+def variant_markers(variants: list[str]) -> dict[str, str]:
+    """One marker per variant, none shared. Past :data:`MARKERS`, the variant's number drawn
+    as the marker (``$13$``), never a repeat."""
+    return {v: MARKERS[i] if i < len(MARKERS) else f"${i + 1}$" for i, v in enumerate(variants)}
+
+
 def render(points: list[Point], host: str, target: float | None, out: Path) -> Path:
     """Draw the points to ``out`` (PNG)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.patches import Patch
 
-    markers = ["o", "s", "^", "D", "v", "P", "X", "*", "<", ">"]
     variants = sorted({p.variant for p in points})
+    markers = variant_markers(variants)
     sets = sorted({p.weights for p in points})
     colours = plt.get_cmap("tab10")
     fig, ax = plt.subplots(figsize=(12, 6), dpi=120)
     for p in points:
-        v, w = variants.index(p.variant), sets.index(p.weights)
-        colour = colours(w % 10)
-        ax.scatter(p.ms, 100 * p.agreement, marker=markers[v % len(markers)], s=60,
+        colour = colours(sets.index(p.weights) % 10)
+        ax.scatter(p.ms, 100 * p.agreement, marker=markers[p.variant], s=60,
                    facecolors="none" if p.refused else colour, edgecolors=colour, linewidths=1.5)
     if target is not None:
         ax.axhline(100 * target, color="grey", linestyle="--", linewidth=1)
         ax.text(ax.get_xlim()[1], 100 * target, f" INT8 gate {100 * target:g} %", va="bottom", ha="right",
                 color="grey", fontsize=8)
-    for i, v in enumerate(variants):
-        ax.scatter([], [], marker=markers[i % len(markers)], color="black", label=v)
-    for i, w in enumerate(sets):
-        ax.scatter([], [], marker="o", color=colours(i % 10), label=f"weights: {w}")
+    for v in variants:
+        ax.scatter([], [], marker=markers[v], color="black", label=v)
+    handles, _ = ax.get_legend_handles_labels()
+    handles += [Patch(color=colours(i % 10), label=f"weights: {w}") for i, w in enumerate(sets)]
     if any(p.refused for p in points):
-        ax.scatter([], [], marker="o", facecolors="none", edgecolors="black", label="refused by the gate (hollow)")
+        handles.append(Patch(facecolor="none", edgecolor="black", label="refused by the gate (hollow)"))
     ax.set_xlabel("ms/frame (mean)")
     ax.set_ylabel("label agreement with ONNX Runtime FP32 (%)")
     ax.set_title(f"speed against agreement, {host}", fontsize=10)
     ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
+    ax.legend(handles=handles, fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out)

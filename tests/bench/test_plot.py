@@ -176,3 +176,12 @@ def test_readme_weight_bits_table_is_current():
     readme = (RESULTS.parent / "README.md").read_text()
     between = readme[readme.index(table.BITS_BEGIN) + len(table.BITS_BEGIN) + 1: readme.index(table.BITS_END)]
     assert between == table.render_weight_bits(table.load_weight_bits_rows(RESULTS)) + "\n"
+
+
+def test_each_marker_means_one_variant():
+    """A marker stands for one variant only (the plot had ten shapes for twelve variants, so a
+    circle meant two); weight sets are colours, never a marker."""
+    variants = [f"variant {i}" for i in range(len(plot.MARKERS) + 5)]
+    markers = plot.variant_markers(variants)
+    assert len(set(markers.values())) == len(variants)
+    assert [markers[v] for v in variants[: len(plot.MARKERS)]] == list(plot.MARKERS)
