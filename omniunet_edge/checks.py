@@ -36,6 +36,29 @@ statistics can say it came in another unit than the API's (Celsius, metres):
 Both only run when the frame's maximum could satisfy them (>= 200 for thermal, > 100 m for
 depth), so a normal frame pays nothing for them.
 
+One fault, one flag (:func:`sensor_faults`, :func:`switched_off`). A whole-frame fault gives
+one flag, named for the sensor whose frame has it; what follows from it is not flagged again
+under another name. Three faults make a whole frame unusable, and for them the sensor is
+switched off before registration (:func:`switched_off`), the same way for depth and thermal:
+
+* every pixel missing (``{m}_frame_nonfinite_pixels`` equal to the frame's pixel count);
+* a constant frame (``{m}_frame_constant``: a stuck sensor, or depth all holes), whose
+  values are no scene: thermal registered onto it would be a fiction too;
+* a unit fault (``thermal_likely_kelvin``, ``depth_likely_millimetres``). Decided once for
+  both sensors: switched off, not kept. Kept, either frame clamps to a saturated channel
+  (Kelvin thermal to 50 C wherever it is in view, so the channel becomes the out-of-view
+  mask; millimetre depth to 10 m except its holes, so it becomes the hole mask or, without
+  holes, a constant), which is no information that looks like some; the network is trained
+  with a sensor missing, which is the published fallback. The frame is never rescaled (the
+  flag's guess may be wrong). A millimetre frame's values above :data:`PLAUSIBLE` are that
+  one fault, so no ``depth_frame_implausible_pixels`` comes with the unit flag.
+
+A sensor switched off this way carries that one flag: no ``{m}_absent`` (it arrived), no
+``{m}_constant`` or ``{m}_nonfinite_pixels`` from the crop. Thermal is registered through
+depth, so a depth frame switched off (or absent) leaves thermal unregistrable: flagged
+``thermal_unregistrable_without_depth`` (thermal's own state, the one flag it gets), never
+``thermal_constant``, which would blame the thermal camera.
+
 Over 300 lines because it is every check of every input in one place (forms, settings,
 whole-frame faults, unit heuristics, the output contract), so no stage trusts what it gets.
 """
@@ -237,9 +260,10 @@ def drop_invalid(depth, thermal, invalid: Collection[str] | str | None):
 def sensor_faults(name: str, frame: NDArray) -> dict[str, int]:
     """Faults of one whole sensor frame (``name`` "depth" in metres or "thermal" in Celsius;
     masked pixels already NaN): NaN/inf pixel count, count of finite pixels outside
-    :data:`PLAUSIBLE`, a constant frame, and the unit heuristics (:func:`unit_faults`). Empty
-    when the frame is healthy; two passes over it in that case (a third, and a median, only
-    when its maximum could be another unit's)."""
+    :data:`PLAUSIBLE`, a constant frame, and the unit heuristics (:func:`unit_faults`), one
+    flag per fault: an all-missing frame gives its NaN/inf count alone, a unit fault no
+    out-of-range count beside it. Empty when the frame is healthy; two passes over it in that
+    case (a third, and a median, only when its maximum could be another unit's)."""
     lo_ok, hi_ok = PLAUSIBLE[name]
     with np.errstate(invalid="ignore"):
         lo, hi = frame.min(), frame.max()  # NaN propagates into both
@@ -257,15 +281,34 @@ def sensor_faults(name: str, frame: NDArray) -> dict[str, int]:
         values = frame[finite]
     else:
         values = frame
-    n_out = int(np.count_nonzero((values < lo_ok) | (values > hi_ok)))
-    if n_out:
-        out[flag(FRAME_IMPLAUSIBLE, name)] = n_out
     vmin, vmax = values.min(), values.max()
     if vmin == vmax:
         out[flag(FRAME_CONSTANT, name)] = 1
-    else:
-        out.update(unit_faults(name, values, float(vmax)))
+        return out
+    unit = unit_faults(name, values, float(vmax))
+    if unit:  # its out-of-range values are the unit fault, not a second one
+        out.update(unit)
+        return out
+    n_out = int(np.count_nonzero((values < lo_ok) | (values > hi_ok)))
+    if n_out:
+        out[flag(FRAME_IMPLAUSIBLE, name)] = n_out
     return out
+
+
+#: The unit fault each sensor can have (:func:`unit_faults`).
+UNIT_FAULTS = {"thermal": THERMAL_LIKELY_KELVIN, "depth": DEPTH_LIKELY_MILLIMETRES}
+
+
+def switched_off(name: str, faults: dict[str, int], n_pixels: int) -> str | None:
+    """The flag of ``faults`` (:func:`sensor_faults` of one whole frame of ``n_pixels``)
+    that makes the frame unusable, so that the sensor is switched off before registration
+    (module docstring, "One fault, one flag"): a unit fault, a constant frame, or every pixel
+    missing; None when the frame is used."""
+    for unusable in (UNIT_FAULTS[name], flag(FRAME_CONSTANT, name)):
+        if unusable in faults:
+            return unusable
+    missing = flag(FRAME_NONFINITE, name)
+    return missing if faults.get(missing, 0) >= n_pixels else None
 
 
 def unit_faults(name: str, values: NDArray, hi: float) -> dict[str, int]:

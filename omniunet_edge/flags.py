@@ -20,19 +20,24 @@ UNUSED_BY_MODEL = "{m}_not_in_model"
 RGB_CONSTANT = "rgb_constant"
 
 # -- whole sensor frames, before registration and crop (checks.sensor_faults) --------------
+#: One flag per fault (checks: "One fault, one flag"). A frame with every pixel missing, a
+#: constant frame and a unit fault switch the sensor off before registration, with that
+#: flag alone (no ``{m}_absent``, ``{m}_constant`` or ``{m}_nonfinite_pixels`` beside it).
 FRAME_NONFINITE = "{m}_frame_nonfinite_pixels"
 FRAME_IMPLAUSIBLE = "{m}_frame_implausible_pixels"
 FRAME_CONSTANT = "{m}_frame_constant"
 #: The frame's statistics say it is in another unit than the API's (value 1; the thresholds
-#: are :mod:`checks`' ``UNIT_HEURISTICS``): thermal in Kelvin instead of Celsius, float depth
-#: in millimetres instead of metres. The frame is still used as given.
+#: are :mod:`checks`' ``KELVIN_*`` and ``MILLIMETRE_MEDIAN``): thermal in Kelvin instead of
+#: Celsius, float depth in millimetres instead of metres. The sensor is switched off (never
+#: rescaled), the same way for both.
 THERMAL_LIKELY_KELVIN = "thermal_likely_kelvin"
 DEPTH_LIKELY_MILLIMETRES = "depth_likely_millimetres"
 
 # -- what the caller or the rig said ------------------------------------------------------
 #: The driver flagged the frame invalid (``invalid=`` of the segment calls); it was dropped.
 INVALID = "{m}_invalid"
-#: Thermal arrived without depth: there is nowhere to project it onto.
+#: Thermal arrived without usable depth (none, invalid, or switched off by a whole-frame
+#: fault): there is nowhere to project it onto, so it is switched off (no ``thermal_absent``).
 THERMAL_UNREGISTRABLE = "thermal_unregistrable_without_depth"
 
 # -- the model's own output (checks.output_fault) ------------------------------------------

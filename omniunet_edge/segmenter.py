@@ -59,10 +59,11 @@ from .checks import (
     check_tensor,
     drop_invalid,
     sensor_faults,
+    switched_off,
     with_missing,
 )
 from .errors import InputError, ModelError
-from .flags import LATE, THERMAL_UNREGISTRABLE
+from .flags import ABSENT, LATE, THERMAL_UNREGISTRABLE, flag
 from .normalise import Normalised, normalise
 from .providers import CUDAConfig, OpenVINOConfig, TensorRTConfig
 from .registration import REALSENSE_DEPTH_SCALE, Registrar, Sampling, depth_to_metres
@@ -329,54 +330,70 @@ class Segmenter:
         return self._run_network(norm, timer, deadline)
 
     def _on_model_grid(self, rgb, depth, thermal, invalid, registered: bool):
-        """Checked frames on the model grid: (rgb, depth metres, thermal, flags). Raw frames
-        are registered and cropped first; registered ones only checked."""
+        """Checked frames on the model grid: (rgb, depth metres, thermal, flags, sensors
+        switched off). Raw frames are registered and cropped first; registered ones only
+        checked."""
         if registered:
             return self._check_frames(rgb, depth, thermal, invalid, self.size, self.size)
         return self._register(rgb, depth, thermal, invalid)
 
     def _register(self, rgb, depth, thermal, invalid):
-        """Check raw frames, register thermal, crop: (rgb, depth metres, thermal, flags) on
-        the model grid."""
+        """Check raw frames, register thermal, crop: (rgb, depth metres, thermal, flags,
+        sensors switched off) on the model grid. Thermal without usable depth is switched off
+        with ``thermal_unregistrable_without_depth`` (checks: one fault, one flag)."""
         if self._registrar is None:
             raise ModelError(
                 f"no calibration for a {self.size[0]}x{self.size[1]} model: pass calibration= or use segment_registered"
             )
         cal = self._registrar.calibration
-        rgb, depth_m, thermal, flags = self._check_frames(
+        rgb, depth_m, thermal, flags, off = self._check_frames(
             rgb, depth, thermal, invalid, (cal.depth.height, cal.depth.width), (cal.thermal.height, cal.thermal.width)
         )
         registered = None
         if thermal is not None:
             if depth_m is None:
                 flags[THERMAL_UNREGISTRABLE] = 1
+                off = off | {"thermal"}
             else:
                 registered = self._registrar.register(thermal, depth_m)
         rgb_c = self._registrar.crop(rgb)
         depth_c = self._registrar.crop(depth_m) if depth_m is not None else None
-        return rgb_c, depth_c, registered, flags
+        return rgb_c, depth_c, registered, flags, off
 
     def _check_frames(self, rgb, depth, thermal, invalid, dsize, tsize):
         """Check the frames against the expected sizes (RGB/depth ``dsize``, thermal
-        ``tsize``); drop the ones flagged invalid; plain native arrays with masked pixels
-        NaN; depth to float64 metres: (rgb, depth metres, thermal, flags)."""
+        ``tsize``); drop the ones flagged invalid and switch off those whose whole frame is
+        unusable (:func:`~omniunet_edge.checks.switched_off`); plain native arrays with
+        masked pixels NaN; depth to float64 metres: (rgb, depth metres, thermal, flags,
+        sensors switched off)."""
         depth, thermal, flags = drop_invalid(depth, thermal, invalid)
         rgb = check_rgb(rgb, dsize)
         depth_m = depth_mask = thermal_mask = None
+        off: set[str] = set()
         if depth is not None:
             depth, depth_mask = check_frame("depth", depth, dsize)
         if thermal is not None:
             thermal, thermal_mask = check_frame("thermal", thermal, tsize, floats_only=True)
             thermal = with_missing(thermal, thermal_mask)
-            flags.update(sensor_faults("thermal", thermal))
+            faults = sensor_faults("thermal", thermal)
+            flags.update(faults)
+            if switched_off("thermal", faults, thermal.size):
+                thermal = None
+                off.add("thermal")
         if depth is not None:
             depth_m = with_missing(depth_to_metres(depth, self.depth_scale), depth_mask)
-            flags.update(sensor_faults("depth", depth_m))
-        return rgb, depth_m, thermal, flags
+            faults = sensor_faults("depth", depth_m)
+            flags.update(faults)
+            if switched_off("depth", faults, depth_m.size):
+                depth_m = None
+                off.add("depth")
+        return rgb, depth_m, thermal, flags, frozenset(off)
 
-    def _normalise(self, rgb, depth_m, thermal, flags) -> Normalised:
+    def _normalise(self, rgb, depth_m, thermal, flags, off=frozenset()) -> Normalised:
         norm = normalise(rgb, depth_m, thermal, model_modalities=self.info.modalities,
                          norm=self.info.normalisation, bgr=self.bgr)
+        for m in off:  # it arrived: its own flag says why it is off
+            norm.flags.pop(flag(ABSENT, m), None)
         norm.flags = {**flags, **norm.flags}
         return norm
 

@@ -86,7 +86,8 @@ def test_missing_thermal_switches_the_modality_off(seg, scene):
 
 def test_constant_thermal_is_flagged_not_nan(seg, scene):
     r = seg.segment(scene.rgb, scene.depth, np.full_like(scene.thermal, 21.0))
-    assert r.flags == {"thermal_frame_constant": 1, "thermal_constant": 1} and r.modalities == ("rgb", "depth")
+    # one fault, one flag: the whole frame's (checks), no crop-level thermal_constant beside it
+    assert r.flags == {"thermal_frame_constant": 1} and r.modalities == ("rgb", "depth")
     assert np.isfinite(r.confidence).all()
 
 
