@@ -4,8 +4,10 @@ Every failure is an :class:`~omniunet_edge.errors.OmniUnetError`: ``InputError``
 frame is refused (locally, over the size limit or not a plain array; or by the service,
 with its reason), ``ServiceError`` when the service cannot be reached or does not answer
 (no socket, connection refused, timed out, closed mid-reply, busy past the timeout,
-stopping). A full listen backlog (``EAGAIN`` on connect) and a ``busy`` reply are retried
-with a short backoff until ``timeout`` runs out.
+stopping). A call whose ``timeout`` ran out raises :class:`ServiceTimeout`, a
+``ServiceError`` whose message says what timed out and after how many seconds. A full
+listen backlog (``EAGAIN`` on connect) and a ``busy`` reply are retried with a short
+backoff until ``timeout`` runs out.
 """
 
 from __future__ import annotations
@@ -31,8 +33,16 @@ class _Retry(Exception):
     """The service is busy, or its backlog is full: try again after a pause."""
 
 
-class _TimedOut(ServiceError):
-    """The call's timeout ran out."""
+__all__ = ["InputError", "ServiceError", "ServiceTimeout", "request"]
+
+
+class ServiceTimeout(ServiceError):
+    """The call's ``timeout`` ran out: ``what`` timed out (connecting, sending the request,
+    waiting for the reply) after ``timeout_s`` seconds, at ``socket_path``."""
+
+    def __init__(self, what: str, timeout_s: float, socket_path: str) -> None:
+        super().__init__(f"{what} omniunet-serve at {socket_path} timed out after {timeout_s:g} s (the call's timeout)")
+        self.what, self.timeout_s, self.socket_path = what, timeout_s, socket_path
 
 
 def request(socket_path: str | Path, rgb, depth=None, thermal=None, *, deadline_ms: float | None = None,
@@ -65,8 +75,10 @@ def request(socket_path: str | Path, rgb, depth=None, thermal=None, *, deadline_
 
     Raises:
         InputError: the frame was refused, here or by the service (its reason).
-        ServiceError: the service could not be reached, did not answer within ``timeout``,
-            closed the connection, stayed busy, or is stopping.
+        ServiceTimeout: no answer within ``timeout`` (a ServiceError; it says what timed
+            out and the timeout in seconds).
+        ServiceError: the service could not be reached, closed the connection, stayed
+            busy, or is stopping.
     """
     if timeout is not None and not (isinstance(timeout, (int, float)) and timeout > 0):
         raise InputError(f"timeout must be a positive number of seconds or None, got {timeout!r}")
@@ -95,30 +107,33 @@ def request(socket_path: str | Path, rgb, depth=None, thermal=None, *, deadline_
     busy: _Retry | None = None
     while True:
         try:
-            return _exchange(str(socket_path), payload, end)
+            return _exchange(str(socket_path), payload, end, timeout)
         except _Retry as why:
             busy = why
             if time.monotonic() + pause >= end:
                 break
             time.sleep(pause)
             pause = min(2 * pause, _BACKOFF_MAX)
-        except _TimedOut:
+        except ServiceTimeout:
             if busy is None:
                 raise
             break
     raise ServiceError(one_line(f"omniunet-serve at {socket_path} stayed busy for {timeout:g} s: {busy}"))
 
 
-def _exchange(path: str, payload: bytes, end: float) -> dict:
+def _exchange(path: str, payload: bytes, end: float, timeout: float | None) -> dict:
     """One connection: send the request, read the reply."""
-    def left() -> float | None:
+    def timed_out(what: str) -> ServiceTimeout:
+        return ServiceTimeout(what, timeout, path)
+
+    def left(what: str) -> float | None:
         remaining = end - time.monotonic()
         if remaining <= 0:
-            raise _TimedOut(f"no reply from omniunet-serve at {path} within the timeout")
+            raise timed_out(what)
         return None if remaining == math.inf else remaining
 
     with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
-        s.settimeout(left())
+        s.settimeout(left("connecting to"))
         try:
             s.connect(path)
         except (BlockingIOError, InterruptedError) as exc:  # EAGAIN: the listen backlog is full
@@ -128,25 +143,25 @@ def _exchange(path: str, payload: bytes, end: float) -> dict:
         except ConnectionRefusedError:
             raise ServiceError(f"connection refused at {path}: omniunet-serve is not running") from None
         except TimeoutError:
-            raise _TimedOut(f"cannot connect to omniunet-serve at {path} within the timeout") from None
+            raise timed_out("connecting to") from None
         except OSError as exc:
             if exc.errno in (errno.EAGAIN, errno.EWOULDBLOCK):
                 raise _Retry("its listen backlog is full") from exc
             raise ServiceError(one_line(f"cannot connect to omniunet-serve at {path}: {exc}")) from None
         send_failed: OSError | None = None
         try:
-            s.settimeout(left())
+            s.settimeout(left("sending the request to"))
             s.sendall(length_prefix(len(payload)))
             s.sendall(payload)
         except TimeoutError:
-            raise _TimedOut(f"omniunet-serve at {path} did not take the request within the timeout") from None
+            raise timed_out("sending the request to") from None
         except OSError as exc:  # refused mid-send (over a limit, busy): its reply is already here
             send_failed = exc
         try:
-            s.settimeout(left())
+            s.settimeout(left("waiting for the reply of"))
             reply = recv_message(s, limit=MAX_REPLY, max_decoded=MAX_REPLY)
         except TimeoutError:
-            raise _TimedOut(f"no reply from omniunet-serve at {path} within the timeout") from None
+            raise timed_out("waiting for the reply of") from None
         except (ConnectionError, OSError) as exc:
             if send_failed is not None:
                 raise ServiceError(one_line(f"omniunet-serve at {path} closed the connection while the request"

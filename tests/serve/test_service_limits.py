@@ -317,7 +317,7 @@ def test_client_failures_are_typed(start, tmp_path):
         client.request(stale, SCENE.rgb, SCENE.depth, max_request=1000, timeout=2)
     with pytest.raises(InputError, match="timeout must be"):
         client.request(stale, SCENE.rgb, timeout=-1)
-    for behaviour, says in (("silent", "within the timeout"), ("half", "closed the connection"),
+    for behaviour, says in (("silent", "waiting for the reply of .* timed out after 1 s"), ("half", "closed the connection"),
                             ("garbage", "malformed reply"), ("close", "closed the connection"),
                             ("huge", "malformed reply"), ("declares", "malformed reply"),
                             ("bad meta", "malformed reply"), ("no labels", "malformed reply")):
