@@ -15,14 +15,16 @@ provider, CPU), as before there were backends.
 from __future__ import annotations
 
 import importlib
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 
 from ..checks import check_choice
 from ..providers import GPU_PROVIDERS, CUDAConfig, OpenVINOConfig, TensorRTConfig
-from .base import OWN_PROCESS_FLUSH_DENORMALS, Backend
+from .base import NOT_INSTALLED, OWN_PROCESS_FLUSH_DENORMALS, Backend, import_problem
 from .openvino import OPENVINO_EXTRA
 
+log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class BackendKind:
@@ -35,13 +37,13 @@ class BackendKind:
     package: str
     install: str
 
+    def import_problem(self) -> str | None:
+        """:func:`.base.import_problem` of the engine's package: None where it imports."""
+        return import_problem(self.package)
+
     def installed(self) -> bool:
-        """The engine's package imports here."""
-        try:
-            importlib.import_module(self.package)
-        except ImportError:
-            return False
-        return True
+        """The engine's package imports here (a broken install is not installed)."""
+        return self.import_problem() is None
 
     def load(self) -> type[Backend]:
         return getattr(importlib.import_module(self.module, __name__), self.cls)
@@ -82,12 +84,25 @@ def open_backend(model_path: str | Path, device: str = "auto", backend: str = "a
                              openvino=openvino, flush_denormals=flush_denormals)
     if backend == "onnxruntime" or device != "auto" or ort.providers_requested[0] in GPU_PROVIDERS:
         return ort  # TensorRT and CUDA stay on ONNX Runtime
-    if not BACKENDS["openvino"].installed():
+    problem = BACKENDS["openvino"].import_problem()
+    if problem is not None:
+        if problem != NOT_INSTALLED:
+            _say_once(f"OpenVINO is installed but cannot be imported here ({problem}); device auto runs ONNX Runtime")
         return ort
     from .choice import choose
 
     return choose(ort, threads=threads, openvino=openvino or OpenVINOConfig(), flush_denormals=flush_denormals)
 
 
-__all__ = ["BACKENDS", "BACKEND_CHOICES", "OWN_PROCESS_FLUSH_DENORMALS", "Backend", "BackendKind",
+_SAID: set[str] = set()
+
+
+def _say_once(message: str) -> None:
+    """Log ``message`` as a warning the first time this process meets it."""
+    if message not in _SAID:
+        _SAID.add(message)
+        log.warning("%s", message)
+
+
+__all__ = ["BACKENDS", "BACKEND_CHOICES", "NOT_INSTALLED", "OWN_PROCESS_FLUSH_DENORMALS", "Backend", "BackendKind",
            "installed_backends", "open_backend"]

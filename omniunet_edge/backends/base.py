@@ -92,6 +92,27 @@ def refuse_foreign(path: Path) -> None:
     ModelInfo.from_metadata(meta)
 
 
+#: :func:`import_problem` of a package that is not there at all.
+NOT_INSTALLED = "not installed"
+
+
+def import_problem(package: str) -> str | None:
+    """None where ``package`` (an engine's) imports here; else why not: :data:`NOT_INSTALLED`
+    (no such package), or, for a broken install whose import raises anything (a RuntimeError
+    from a mismatched native library, an ImportError of a part of it), that error on one line."""
+    import importlib
+
+    try:
+        importlib.import_module(package)
+    except ModuleNotFoundError as exc:
+        if exc.name == package:
+            return NOT_INSTALLED
+        return one_line(f"{type(exc).__name__}: {exc}")
+    except Exception as exc:  # a broken install raises whatever its native part raises
+        return one_line(f"{type(exc).__name__}: {exc}")
+    return None
+
+
 def check_device(device: object) -> str:
     if not isinstance(device, str):
         raise InputError(f"device must be a string ('auto', 'tensorrt', 'cuda', 'openvino' or 'cpu'), got {device!r}")

@@ -13,6 +13,10 @@ and its figures are logged, kept on the chosen backend (``Backend.selection``, w
 key of the host), so a later load on the same host re-uses it without measuring. A record
 is keyed by everything the figures depend on (CPU model and its AVX-512/AMX flags, threads,
 ONNX Runtime's and OpenVINO's versions, the precision); anything else is a new measurement.
+A record is read as every untrusted file is (:func:`..files.read_regular`: a regular file of at
+most :data:`RECORD_MAX_BYTES`, never blocking on a FIFO) and its fields checked; one that
+fails is ignored with a warning naming it and measured again, the new record replacing it. A
+measurement (the slow first load of a model on a host) is announced at WARNING before it starts.
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import math
 import platform
 import statistics
 import time
@@ -28,7 +33,8 @@ from pathlib import Path
 
 from ..cache import openvino_dir
 from ..contract import sha256_file
-from ..errors import ModelError, ProviderError
+from ..errors import ModelError, ProviderError, one_line, quoted
+from ..files import FileRefused, read_regular, write_atomic
 from ..providers import CPU, OpenVINOConfig, physical_cores
 from .base import Backend, seeded_feeds
 
@@ -38,6 +44,15 @@ log = logging.getLogger(__name__)
 CHOICE_RUNS = 5
 #: OpenVINO is chosen only where its fastest run takes less than this fraction of ONNX Runtime's.
 OPENVINO_MARGIN = 0.95
+#: How long a first measurement takes, for the warning that says one is starting.
+MEASURE_TIME_EXAMPLE = ("about a minute and a half for the published network at 720x900 on 2 idle cores,"
+                        " several minutes on a busy host")
+#: The engines a record may have chosen.
+BACKEND_NAMES = ("onnxruntime", "openvino")
+#: A record is a few KB (its host, figures and reason); a larger file is no record.
+RECORD_MAX_BYTES = 64 * 1024
+#: The longest reason a record may give (a one-line refusal, with room to spare).
+REASON_MAX_CHARS = 2000
 #: CPU flags the engines' kernels depend on (/proc/cpuinfo names).
 HOST_FLAGS = ("avx2", "avx512f", "avx512_vnni", "avx512_bf16", "amx_tile", "amx_bf16", "amx_int8")
 
@@ -87,24 +102,66 @@ def measure(backends: dict[str, Backend], runs: int = CHOICE_RUNS) -> dict[str, 
 
 
 def _read(path: Path, sha: str, host: dict) -> dict | None:
+    """The record at ``path`` for this model and host, or None: none there (the first load),
+    or one that cannot be used, which is ignored with a warning naming it (and measured
+    again, the new record replacing it). Read as every untrusted file is (:mod:`..files`: a
+    regular file of at most :data:`RECORD_MAX_BYTES`, never blocking on a FIFO)."""
     try:
-        rec = json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
-    if not isinstance(rec, dict) or rec.get("sha256") != sha or rec.get("host") != host \
-            or rec.get("chosen") not in ("onnxruntime", "openvino"):
-        return None
-    return rec
+        rec = json.loads(read_regular(path, RECORD_MAX_BYTES))
+    except FileRefused as exc:
+        if exc.reason == "does not exist":
+            return None
+        why = exc.reason
+    except (ValueError, RecursionError) as exc:  # UnicodeDecodeError is a ValueError
+        why = one_line(f"is not JSON ({type(exc).__name__}: {exc})")
+    else:
+        why = _record_problem(rec, sha, host)
+        if why is None:
+            return rec
+    log.warning("device auto: ignoring the choice record %s: it %s; measuring again", path, why)
+    return None
+
+
+def _record_problem(rec: object, sha: str, host: dict) -> str | None:
+    """Why ``rec`` is no record of this model on this host (a phrase after "it"), or None."""
+    if not isinstance(rec, dict):
+        return f"holds {type(rec).__name__}, not an object"
+    if rec.get("sha256") != sha:
+        return f"is not this model's (sha256 {quoted(rec.get('sha256'))})"
+    if rec.get("host") != host:
+        return "was measured on another host or versions"
+    if rec.get("chosen") not in BACKEND_NAMES:
+        return f"has chosen {quoted(rec.get('chosen'))}, not one of {', '.join(BACKEND_NAMES)}"
+    reason = rec.get("reason")
+    if "reason" not in rec:
+        return "lacks its reason"
+    if not isinstance(reason, str) or not reason or len(reason) > REASON_MAX_CHARS or "\n" in reason:
+        return f"has reason {quoted(reason)}, not one line of text"
+    if not isinstance(rec.get("created"), str):
+        return f"has created {quoted(rec.get('created'))}, not a time"
+    figures = rec.get("figures")
+    if figures is None:
+        return None if rec["chosen"] == "onnxruntime" else "has no figures for its choice of openvino"
+    if not isinstance(figures, dict) or sorted(figures) != sorted(BACKEND_NAMES):
+        return f"has figures {quoted(figures)}, not one entry per engine"
+    for name, f in figures.items():
+        runs = f.get("runs_ms") if isinstance(f, dict) else None
+        if (not isinstance(runs, list) or not runs
+                or not all(_is_ms(v) for v in [*runs, f.get("min_ms"), f.get("median_ms")])):
+            return f"has figures for {name} {quoted(f)}, not times in ms"
+    return None
+
+
+def _is_ms(value: object) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) and value >= 0
 
 
 def _write(path: Path, rec: dict) -> None:
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(rec, indent=2) + "\n")
-        tmp.replace(path)
-    except OSError as exc:  # a read-only cache costs a measurement next time, nothing else
-        log.warning("cannot record the backend choice in %s: %s", path, exc)
+        write_atomic(path, json.dumps(rec, indent=2) + "\n")  # replaces a link or FIFO there, never writes through it
+    except (OSError, FileRefused) as exc:  # a read-only cache costs a measurement next time, nothing else
+        log.warning("cannot record the backend choice in %s: %s", path, getattr(exc, "reason", exc))
 
 
 def choose(ort: Backend, *, threads: int | None, openvino: OpenVINOConfig, flush_denormals: bool) -> Backend:
@@ -120,6 +177,11 @@ def choose(ort: Backend, *, threads: int | None, openvino: OpenVINOConfig, flush
     reference = ort if ort.providers[0] == CPU else None
     if rec is not None and rec["chosen"] == "onnxruntime":
         return _chosen(ort, rec, "record", path)
+    if rec is None:
+        log.warning("device auto: measuring ONNX Runtime and OpenVINO on %s once for this host (compiles it for"
+                    " OpenVINO, checks OpenVINO's outputs against ONNX Runtime's, then times %d runs on each:"
+                    " seconds for a small graph, %s); the choice is recorded under %s for later loads",
+                    ort.path.name, 1 + CHOICE_RUNS, MEASURE_TIME_EXAMPLE, path.parent)
     try:
         ov = OpenVINOBackend(ort.path, "auto", threads=threads, openvino=openvino,
                              flush_denormals=flush_denormals, reference=reference)

@@ -23,7 +23,11 @@ contract metadata, the device, and the compile properties:
   folder per precision: a later load skips the compile. OpenVINO 2026.5 keys its blobs
   without the precision hint: a bf16 compile that found the f32 blob of the same file loaded
   it and gave NaN logits (0.01 % of labels equal at 720x900; the gate refused it), so the
-  precisions never share a folder.
+  precisions never share a folder. A model loaded from that cache that fails its signature or
+  parity check (a blob whose weights were garbled on disk loads, and failed parity on every
+  load), or a compile that fails with blobs there, names the cache as the suspect and is
+  compiled once more from the ONNX file; that blob replaces the cached one, and only a failure
+  of the fresh compile is a refusal.
 - ``CPU_DENORMALS_OPTIMIZATION`` is never set, whatever ``flush_denormals`` says: OpenVINO
   2026.5 sets FTZ/DAZ on the *calling* thread with it (measured: after the compile, the
   embedding process's main thread read 1e-320 as 0, so a hostile rig file's 1e-320 focal
@@ -35,10 +39,13 @@ contract metadata, the device, and the compile properties:
 from __future__ import annotations
 
 import logging
+import os
+import shutil
+import tempfile
 import threading
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from numpy.typing import NDArray
@@ -50,7 +57,7 @@ from ..engines import read_metadata
 from ..errors import ModelError, OmniUnetError, ProviderError, one_line
 from ..onnxfile import is_qdq
 from ..providers import OPENVINO_PRECISIONS, OpenVINOConfig, physical_cores
-from .base import Backend, check_device, checked_path, refuse_foreign
+from .base import NOT_INSTALLED, Backend, check_device, checked_path, import_problem, refuse_foreign
 from .parity import Parity, parity
 
 log = logging.getLogger(__name__)
@@ -104,10 +111,11 @@ def openvino_plan(path: Path, cfg: OpenVINOConfig, *, threads: int | None = None
 
 
 def openvino_version() -> str | None:
-    """The installed OpenVINO's version, or None where it cannot be imported."""
+    """The installed OpenVINO's version, or None where it cannot be imported (not installed,
+    or a broken install whose import raises)."""
     try:
         import openvino as ov
-    except ImportError:
+    except Exception:  # a broken install raises whatever its native part raises
         return None
     return str(ov.__version__)
 
@@ -146,7 +154,10 @@ def compile_model(plan: OpenVINOPlan):
         ProviderError: the device lacks the precision asked for.
         ModelError: OpenVINO cannot read or compile the file (its reason, on one line).
     """
-    core_ = core()
+    try:
+        core_ = core()
+    except Exception as exc:  # OpenVINO's own exception types: a plugin that cannot load
+        raise ProviderError(one_line(f"OpenVINO cannot start here: {type(exc).__name__}: {exc}")) from None
     try:
         caps = [str(c) for c in core_.get_property(plan.device, "OPTIMIZATION_CAPABILITIES")]
     except Exception as exc:  # OpenVINO raises RuntimeError for a device it lacks
@@ -160,6 +171,15 @@ def compile_model(plan: OpenVINOPlan):
     except Exception as exc:  # OpenVINO's own exception types
         raise ModelError(one_line(f"OpenVINO cannot compile model {plan.model}: {type(exc).__name__}: {exc}")) from None
     return compiled, time.perf_counter() - t0
+
+
+def loaded_from_cache(compiled) -> bool:
+    """Whether OpenVINO loaded ``compiled`` from its compiled-model cache (False where the
+    device cannot tell)."""
+    try:
+        return bool(compiled.get_property("LOADED_FROM_CACHE"))
+    except Exception:  # OpenVINO raises RuntimeError for a property a device lacks
+        return False
 
 
 def element_type_name(t) -> str:
@@ -205,23 +225,79 @@ class OpenVINOBackend(Backend):
         if device not in ("auto", "cpu"):
             raise ProviderError(f"backend 'openvino' runs on OpenVINO's own device (OpenVINOConfig.device_type);"
                                 f" device must be 'auto' or 'cpu', got {device!r}")
-        if openvino_version() is None:
+        problem = import_problem("openvino")
+        if problem == NOT_INSTALLED:
             raise ProviderError(f"backend 'openvino' needs OpenVINO, which is not installed ({OPENVINO_EXTRA})")
+        if problem is not None:
+            raise ProviderError(f"backend 'openvino' needs OpenVINO, which is installed but cannot be imported here:"
+                                f" {problem} (reinstall it: {OPENVINO_EXTRA})")
         self.plan = openvino_plan(self.path, openvino or OpenVINOConfig(), threads=threads,
                                   flush_denormals=self.flush_denormals)
         self.info = ModelInfo.from_metadata(self.plan.metadata)
         self._check_engine_allowed("openvino")  # before the compile
-        self._compiled, self.compile_s = compile_model(self.plan)
+        self._lock = threading.Lock()
+        #: The gate's figures against ONNX Runtime's CPU provider.
+        self.parity: Parity = self._compile_checked(reference)
+
+    def _compile_checked(self, reference: Backend | None) -> Parity:
+        """:meth:`_compile` the plan; where that fails on a model OpenVINO loaded from its
+        compiled-model cache (a blob whose weights were garbled on disk loads, and then fails
+        the parity check on every load), or the compile fails with blobs in the cache, the
+        cache is the suspect: the model is compiled once more from the ONNX file, into an
+        empty folder beside the cache, and that blob replaces the cached one. Only a failure
+        of that fresh compile is the model's own (raised as it is).
+
+        Raises:
+            ModelError, ProviderError: as :meth:`_compile`, from the fresh compile.
+        """
+        cache = self.plan.cache_dir
+        try:
+            return self._compile(self.plan, reference)
+        except (ModelError, ProviderError) as exc:
+            if cache is None or not (self._from_cache or (self._from_cache is None and isinstance(exc, ModelError)
+                                                          and any(cache.glob("*.blob")))):
+                raise
+            log.warning("OpenVINO's compiled-model cache %s is the suspect: %s %s failed (%s); dropping the"
+                        " cached blob and compiling %s again from the ONNX file, once", cache,
+                        "the cached compile of" if self._from_cache else "with blobs there, the compile of",
+                        self.path.name, exc, self.path.name)
+        self._compiled = self._request = None  # the suspect blob's model, before its file is replaced
+        try:
+            fresh = Path(tempfile.mkdtemp(prefix=".fresh-", dir=cache))
+        except OSError as exc:
+            log.warning("cannot make a folder in OpenVINO's cache %s (%s): compiling %s without the cache", cache,
+                        exc.strerror or exc, self.path.name)
+            return self._compile(replace(self.plan, properties={
+                k: v for k, v in self.plan.properties.items() if k != "CACHE_DIR"}), reference)
+        try:
+            return self._compile(replace(self.plan, properties={**self.plan.properties, "CACHE_DIR": str(fresh)}),
+                                 reference)
+        finally:
+            for blob in fresh.glob("*.blob"):  # a correct compile of the file, passed or not
+                try:
+                    os.replace(blob, cache / blob.name)
+                    log.warning("replaced the cached OpenVINO blob %s with a fresh compile of %s", cache / blob.name,
+                                self.path.name)
+                except OSError as exc:
+                    log.warning("cannot replace the cached OpenVINO blob %s: %s", cache / blob.name, exc.strerror or exc)
+            shutil.rmtree(fresh, ignore_errors=True)
+
+    def _compile(self, plan: OpenVINOPlan, reference: Backend | None) -> Parity:
+        """Compile (or load from OpenVINO's cache) ``plan``, check the signature and the
+        parity gate; ``_from_cache`` says whether the model came from the cache (None where
+        the compile itself failed)."""
+        self._from_cache = None
+        self._compiled, self.compile_s = compile_model(plan)
+        self._from_cache = loaded_from_cache(self._compiled)
         self._check_signature()
         self._request = self._compiled.create_infer_request()
-        self._lock = threading.Lock()
         self._ports = {p.get_any_name(): p for p in self._compiled.outputs}
         #: What OpenVINO compiled to ("f32", "bf16"): the hint asked for, as the device took it.
         self.precision = element_type_name(self._compiled.get_property("INFERENCE_PRECISION_HINT"))
-        log.info("OpenVINO %s compiled %s in %.1f s (%s, %s threads)", self.plan.device, self.path.name,
-                 self.compile_s, self.precision, self.plan.properties["INFERENCE_NUM_THREADS"])
-        #: The gate's figures against ONNX Runtime's CPU provider.
-        self.parity: Parity = self._check_parity(reference)
+        log.info("OpenVINO %s %s %s in %.1f s (%s, %s threads)", plan.device,
+                 "loaded the cached compile of" if self._from_cache else "compiled", self.path.name,
+                 self.compile_s, self.precision, plan.properties["INFERENCE_NUM_THREADS"])
+        return self._check_parity(reference)
 
     def _check_parity(self, reference: Backend | None) -> Parity:
         from .onnxrt import OnnxRuntimeBackend

@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -318,3 +320,222 @@ def test_auto_keeps_onnxruntime_where_openvino_is_refused(untrained_onnx, small_
     b = open_backend(untrained_onnx, "auto")
     assert type(b) is OnnxRuntimeBackend and b.selection["chosen"] == "onnxruntime"
     assert b.selection["reason"].startswith("OpenVINO refused: backend 'openvino' (f32) refused:")
+
+
+# -- hostile caches and installs ------------------------------------------------------------------
+
+def _faster_openvino(backends, runs=choice.CHOICE_RUNS):
+    return {name: [5.0] * runs if name == "openvino" else [9.0] * runs for name in backends}
+
+
+def _host() -> dict:
+    """What ``device="auto"`` keys its record by on this host (default settings)."""
+    from omniunet_edge.providers import physical_cores
+
+    return choice.host_identity(physical_cores(), "f32")
+
+
+def _record_of(model) -> Path:
+    """Where ``device="auto"`` records its choice for ``model`` on this host (default settings)."""
+    return choice.record_path(sha256_file(model), _host(), OpenVINOConfig())
+
+
+def _warnings(caplog, text: str) -> list[str]:
+    return [r.getMessage() for r in caplog.records if r.levelname == "WARNING" and text in r.getMessage()]
+
+
+def _load_bounded(fn):
+    """``fn()`` in a daemon thread, waited on with a bound only a hang reaches (a FIFO read
+    blocked every load before the record was read as an untrusted file)."""
+    import threading
+
+    out: dict = {}
+
+    def target():
+        try:
+            out["value"] = fn()
+        except BaseException as exc:  # noqa: BLE001 - handed to the test
+            out["error"] = exc
+
+    t = threading.Thread(target=target, daemon=True)
+    t.start()
+    t.join(600)
+    assert not t.is_alive(), "the load hung"
+    if "error" in out:
+        raise out["error"]
+    return out["value"]
+
+
+@needs_openvino
+@pytest.mark.parametrize("kind,why", [
+    ("fifo", "it is not a regular file (a FIFO)"),
+    ("dev_zero", "it is not a regular file (a device)"),
+    ("no_reason", "it lacks its reason"),
+    ("not_json", "it is not JSON (JSONDecodeError"),
+    ("huge", f"it is {2 * choice.RECORD_MAX_BYTES} bytes; at most {choice.RECORD_MAX_BYTES} are read"),
+    ("bad_figures", "it has figures for openvino"),
+])
+def test_a_bad_choice_record_is_ignored_and_measured_again(untrained_onnx, cache, monkeypatch, caplog, kind, why):
+    """A record that is a FIFO (it hung every load), a link to /dev/zero (read until
+    MemoryError), JSON without its reason (KeyError on every load), not JSON, too big, or with
+    figures that are no times: one warning naming it, a fresh measurement, and a good record
+    in its place (written beside, renamed over: never through the link)."""
+    _openvino_or_skip(untrained_onnx)
+    monkeypatch.setattr(choice, "measure", _faster_openvino)
+    path = _record_of(untrained_onnx)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    good = {"sha256": sha256_file(untrained_onnx), "host": _host(),
+            "chosen": "openvino", "figures": {n: {"min_ms": 1.0, "median_ms": 1.0, "runs_ms": [1.0]}
+                                              for n in ("onnxruntime", "openvino")},
+            "reason": "r", "created": "now"}
+    if kind == "fifo":
+        os.mkfifo(path)
+    elif kind == "dev_zero":
+        path.symlink_to("/dev/zero")
+    elif kind == "no_reason":
+        path.write_text(json.dumps({k: v for k, v in good.items() if k != "reason"}))
+    elif kind == "not_json":
+        path.write_text("{not json")
+    elif kind == "huge":
+        path.write_text(" " * (2 * choice.RECORD_MAX_BYTES))
+    else:
+        path.write_text(json.dumps({**good, "figures": {**good["figures"], "openvino": {"min_ms": "fast"}}}))
+    caplog.set_level("WARNING")
+    b = _load_bounded(lambda: open_backend(untrained_onnx, "auto"))
+    assert b.name == "openvino" and b.selection["source"] == "measured" and b.selection["record"] == str(path)
+    ignored = _warnings(caplog, "ignoring the choice record")
+    assert len(ignored) == 1 and ignored[0].startswith(f"device auto: ignoring the choice record {path}: {why}")
+    assert path.is_file() and not path.is_symlink() and json.loads(path.read_text())["chosen"] == "openvino"
+    caplog.clear()
+    monkeypatch.setattr(choice, "measure", _must_not_measure)
+    assert open_backend(untrained_onnx, "auto").selection["source"] == "record" and not _warnings(caplog, "record")
+
+
+@needs_openvino
+def test_the_first_measurement_is_announced_once(untrained_onnx, cache, monkeypatch, caplog):
+    """The slow first load of ``device="auto"`` says, at WARNING (shown on stderr even where
+    the caller configured no logging), before it starts, what it does and about how long; a
+    load that finds the record says nothing of it."""
+    _openvino_or_skip(untrained_onnx)
+    monkeypatch.setattr(choice, "measure", _faster_openvino)
+    caplog.set_level("WARNING")
+    Segmenter(untrained_onnx, device="auto")
+    said = _warnings(caplog, "measuring ONNX Runtime and OpenVINO")
+    assert said == [f"device auto: measuring ONNX Runtime and OpenVINO on {untrained_onnx.name} once for this host"
+                    " (compiles it for OpenVINO, checks OpenVINO's outputs against ONNX Runtime's, then times"
+                    f" {1 + choice.CHOICE_RUNS} runs on each: seconds for a small graph,"
+                    f" {choice.MEASURE_TIME_EXAMPLE}); the choice is recorded under {cache / 'openvino' / 'choices'}"
+                    " for later loads"]
+    caplog.clear()
+    monkeypatch.setattr(choice, "measure", _must_not_measure)
+    Segmenter(untrained_onnx, device="auto").warmup()
+    assert not _warnings(caplog, "measuring")
+
+
+_ANNOUNCED = """
+import sys
+from omniunet_edge.backends import choice, open_backend
+choice.measure = lambda backends, runs=5: {n: [5.0] * runs if n == "openvino" else [9.0] * runs for n in backends}
+for _ in range(2):
+    print(open_backend(sys.argv[1], "auto").selection["source"])
+"""
+
+
+@needs_openvino
+def test_the_announcement_reaches_stderr_without_logging_configured(untrained_onnx, cache):
+    import subprocess
+
+    _openvino_or_skip(untrained_onnx)
+    r = subprocess.run([sys.executable, "-c", _ANNOUNCED, str(untrained_onnx)], capture_output=True, text=True,
+                       timeout=600, env={**os.environ, "OMNIUNET_CACHE": str(cache)})
+    assert r.returncode == 0 and r.stdout.split() == ["measured", "record"], r.stderr[-2000:]
+    assert r.stderr.count("device auto: measuring ONNX Runtime and OpenVINO on untrained.onnx once") == 1, r.stderr
+
+
+def _garble_cached_blob(cache) -> tuple[Path, bytes]:
+    """Flip 100 000 bytes at 90 % of the one cached OpenVINO blob (weights, on this OpenVINO:
+    the blob still loads and gives other logits); its path and the garbled bytes."""
+    (blob,) = (cache / "openvino" / "compiled-f32").glob("*.blob")
+    data = bytearray(blob.read_bytes())
+    start = int(len(data) * 0.9)
+    data[start:start + 100_000] = bytes(b ^ 0xFF for b in data[start:start + 100_000])
+    blob.chmod(0o644)  # OpenVINO writes its blobs read-only
+    blob.write_bytes(bytes(data))
+    return blob, bytes(data)
+
+
+@needs_openvino
+def test_a_garbled_cached_blob_is_dropped_and_compiled_again(untrained_onnx, cache, monkeypatch, caplog):
+    """A cached compile whose weights are garbled on disk loaded and failed parity on every
+    load (``auto`` then recorded ONNX Runtime for good): the cache is named as the suspect,
+    the model compiled once from the ONNX file, and that blob replaces the bad one; the
+    measured choice goes on, and the next load takes the good blob from the cache."""
+    _openvino_or_skip(untrained_onnx)
+    blob, garbled = _garble_cached_blob(cache)
+    monkeypatch.setattr(choice, "measure", _faster_openvino)
+    caplog.set_level("WARNING")
+    b = open_backend(untrained_onnx, "auto")
+    suspect = _warnings(caplog, "is the suspect")
+    if not suspect:
+        pytest.skip("this host's OpenVINO refused (or did not use) the garbled blob itself")
+    assert len(suspect) == 1 and suspect[0].startswith(
+        f"OpenVINO's compiled-model cache {blob.parent} is the suspect: the cached compile of untrained.onnx failed"
+        " (backend 'openvino' (f32) refused: OpenVINO's results on untrained.onnx differ")
+    assert suspect[0].endswith("dropping the cached blob and compiling untrained.onnx again from the ONNX file, once")
+    assert b.name == "openvino" and b.parity.passed and b.selection["chosen"] == "openvino"
+    assert blob.read_bytes() != garbled and list(blob.parent.iterdir()) == [blob]  # no fresh folder left
+    again = OpenVINOBackend(untrained_onnx)
+    assert again._from_cache and again.parity.passed
+
+
+@needs_openvino
+def test_a_refusal_after_the_fresh_compile_is_real(untrained_onnx, small_onnx, cache, caplog):
+    """With a garbled blob in the cache and a model that fails parity anyway (a reference of
+    another network stands in), the fresh compile fails too: that refusal is raised, after
+    one recompile."""
+    _openvino_or_skip(untrained_onnx)
+    _garble_cached_blob(cache)
+    caplog.set_level("WARNING")
+    with pytest.raises(ProviderError) as err:
+        OpenVINOBackend(untrained_onnx, reference=OnnxRuntimeBackend(small_onnx, "cpu"))
+    if not _warnings(caplog, "is the suspect"):
+        pytest.skip("this host's OpenVINO refused (or did not use) the garbled blob itself")
+    assert str(err.value).startswith("backend 'openvino' (f32) refused: OpenVINO's results on untrained.onnx differ")
+    assert len(_warnings(caplog, "is the suspect")) == 1 and len(_warnings(caplog, "replaced the cached")) == 1
+
+
+_BROKEN_OPENVINO = """
+import sys
+from omniunet_edge.backends import open_backend
+from omniunet_edge.errors import ProviderError
+for _ in range(2):
+    print(open_backend(sys.argv[1], "auto").name)
+try:
+    open_backend(sys.argv[1], "auto", "openvino")
+except ProviderError as exc:
+    print("ProviderError:", exc)
+"""
+
+
+def test_a_broken_openvino_install_keeps_onnxruntime(small_onnx, cache, tmp_path):
+    """``import openvino`` raising RuntimeError (a broken install: a fake package first on the
+    path): ``auto`` keeps ONNX Runtime and says why once; ``backend="openvino"`` is refused
+    in one line naming the import error."""
+    import subprocess
+
+    fake = tmp_path / "fake" / "openvino"
+    fake.mkdir(parents=True)
+    (fake / "__init__.py").write_text('raise RuntimeError("libopenvino.so: undefined symbol: ov_core_create")\n')
+    env = {**os.environ, "OMNIUNET_CACHE": str(cache),
+           "PYTHONPATH": os.pathsep.join([str(fake.parent), *filter(None, [os.environ.get("PYTHONPATH")])])}
+    r = subprocess.run([sys.executable, "-c", _BROKEN_OPENVINO, str(small_onnx)], capture_output=True, text=True,
+                       timeout=600, env=env)
+    assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr[-2000:]
+    assert r.stdout.splitlines() == [
+        "onnxruntime", "onnxruntime",
+        "ProviderError: backend 'openvino' needs OpenVINO, which is installed but cannot be imported here:"
+        " RuntimeError: libopenvino.so: undefined symbol: ov_core_create (reinstall it: pip install"
+        " '.[openvino]' in the omniunet-edge checkout (the openvino package))"]
+    assert r.stderr.count("OpenVINO is installed but cannot be imported here (RuntimeError: libopenvino.so:"
+                          " undefined symbol: ov_core_create); device auto runs ONNX Runtime") == 1, r.stderr
+    assert not (cache / "openvino").exists()
