@@ -41,6 +41,16 @@ class ServiceError(OmniUnetError):
     refused, timed out, closed mid-reply, busy, stopping; or its socket is taken."""
 
 
+class FleetError(OmniUnetError):
+    """``omniunet-fleet``: a Ray cluster could not be started or joined, or no worker could
+    be kept alive (:mod:`omniunet_edge.fleet`)."""
+
+
+class FleetUnavailable(FleetError, ImportError):
+    """The fleet extra (Ray) is not installed: ``import omniunet_edge.fleet`` raises this,
+    one line naming ``pip install '.[fleet]'``."""
+
+
 #: Characters of a file's value an error message quotes (:func:`quoted`).
 QUOTE_LIMIT = 200
 

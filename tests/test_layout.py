@@ -225,3 +225,43 @@ def test_the_pending_long_modules_are_still_long():
         if len(text.splitlines()) <= LONG_LINES or any(line.strip().startswith(LONG_MARKER) for line in doc.splitlines()):
             done.append(f"{rel} ({issue})")
     assert not done, "take these out of LONG_PENDING: " + ", ".join(done)
+
+
+#: The optional fleet wing (Ray): only these import Ray, or the wing.
+FLEET_WING = ("omniunet_edge.fleet", "omniunet_edge.cli.fleet")
+
+
+def _in_fleet_wing(module: str) -> bool:
+    return any(module == m or module.startswith(m + ".") for m in FLEET_WING)
+
+
+def test_only_the_fleet_wing_imports_ray_or_the_wing(graph):
+    """The runtime core never imports Ray or omniunet_edge.fleet: only the wing and its CLI do."""
+    bad = sorted(f"{m} -> {d}" for m, deps in graph.items() if not _in_fleet_wing(m)
+                 for d in ({"ray"} & deps["external"]) | {d for d in deps["internal"] if _in_fleet_wing(d)})
+    assert not bad, ", ".join(bad)
+
+
+def _import_time_imports(tree: ast.AST) -> set[str]:
+    """Top-level names imported when a module is imported: every import outside a function."""
+    found: set[str] = set()
+
+    def visit(node: ast.AST) -> None:
+        for child in ast.iter_child_nodes(node):
+            if isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda)):
+                continue
+            if isinstance(child, ast.Import):
+                found.update(a.name.split(".")[0] for a in child.names)
+            elif isinstance(child, ast.ImportFrom) and not child.level and child.module:
+                found.add(child.module.split(".")[0])
+            visit(child)
+
+    visit(tree)
+    return found
+
+
+def test_the_fleet_wing_imports_ray_only_inside_functions():
+    """Importing the wing starts nothing and, without Ray, fails in one line (its __init__)."""
+    paths = sorted((ROOT / "omniunet_edge" / "fleet").rglob("*.py")) + [ROOT / "omniunet_edge" / "cli" / "fleet.py"]
+    bad = [p.relative_to(ROOT).as_posix() for p in paths if "ray" in _import_time_imports(ast.parse(p.read_text()))]
+    assert len(paths) > 2 and not bad, "imports ray at import time: " + ", ".join(bad)
