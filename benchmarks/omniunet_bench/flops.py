@@ -4,8 +4,12 @@ Conventions: a multiply-add counts as 2 FLOPs. Matrix ops (MatMul, Gemm, Conv,
 ConvTranspose) run on the matrix units at the profile's peak for the precision; the rest at
 the fp32 (vector) peak. Bytes are every input (weights included) and output of a node read
 or written once at the precision's element size; pure views (Reshape, Squeeze, Unsqueeze,
-Flatten, Identity) move nothing. The projection is a lower bound: per node
-``max(flops / peak, bytes / bandwidth)``, summed. It is a projection, never a measurement.
+Flatten, Identity) move nothing. The projection is per node
+``max(flops / peak, bytes / bandwidth)``, summed. It is a projection, never a measurement: at a
+profile's published peaks a lower bound on that hardware (``records.ROOFLINE_KIND``), at peaks
+measured on the host as it ran (the cpu profile) only a projection
+(``records.ROOFLINE_MEASURED_KIND``): a measured peak is no true peak. The table never prints
+a bound above the latency it measured (:func:`omniunet_bench.table.projection_line`).
 """
 
 from __future__ import annotations
@@ -18,7 +22,7 @@ import onnx
 from onnx import TensorProto
 
 from .profiles import Mode
-from .records import ROOFLINE_KIND, Roofline
+from .records import ROOFLINE_KIND, ROOFLINE_MEASURED_KIND, Roofline
 
 MATRIX_OPS = {"MatMul", "Gemm", "Conv", "ConvTranspose"}
 VIEW_OPS = {"Reshape", "Squeeze", "Unsqueeze", "Flatten", "Identity"}
@@ -129,7 +133,7 @@ def roofline(costs: list[NodeCost], mode: Mode, precision: str = "fp32") -> Roof
         by_op[c.op] += t * 1e3
         total += t
     return Roofline(
-        kind=ROOFLINE_KIND,
+        kind=ROOFLINE_MEASURED_KIND if mode.peak_measured else ROOFLINE_KIND,
         precision=precision,
         gflop=sum(c.flops for c in costs) / 1e9,
         matrix_gflop=sum(c.flops for c in costs if c.matrix) / 1e9,

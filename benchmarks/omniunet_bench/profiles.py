@@ -16,6 +16,10 @@ import numpy as np
 from omniunet_edge.check.host import paper_devices
 
 PROFILE_NAMES = ("orin", "rtx2070", "cpu")
+#: The name of the mode whose peaks are measured on the host as the benchmark runs (the cpu
+#: profile's): a peak measured on a busy machine, or by another library than the one timed,
+#: is below the true one, so a roofline from it is a projection, never a bound.
+MEASURED_MODE = "measured"
 
 
 class BenchError(Exception):
@@ -30,6 +34,11 @@ class Mode:
     fp16_tensor_tflops: float | None = None
     int8_tops: float | None = None
     gpu_clock_mhz: float | None = None
+
+    @property
+    def peak_measured(self) -> bool:
+        """Whether the peaks were measured here (:data:`MEASURED_MODE`), not published ones."""
+        return self.name == MEASURED_MODE
 
     def has_peak(self, precision: str) -> bool:
         """Whether this mode has a peak of its own for ``precision`` (fp32 always counts)."""
@@ -101,7 +110,7 @@ def measure_cpu_mode(size: int = 2048, copy_mb: int = 256, repeats: int = 5) -> 
     np.copyto(dst, src)
     copy = min(_timed(lambda: np.copyto(dst, src)) for _ in range(repeats))
     return Mode(
-        name="measured",
+        name=MEASURED_MODE,
         fp32_tflops=2 * size**3 / best / 1e12,
         memory_gbs=2 * src.nbytes / copy / 1e9,  # read + write
     )

@@ -281,8 +281,13 @@ class Memory:
         return cls(ours_peak_rss_mb=d["ours_peak_rss_mb"], baseline=base)
 
 
-#: ``Roofline.kind``: what the figure is.
+#: ``Roofline.kind``: what the figure is. At a profile's published peaks, a lower bound on
+#: that hardware...
 ROOFLINE_KIND = "projection (roofline lower bound), not a measurement"
+#: ... at peaks measured on the host as it ran (the cpu profile), a projection only: the peak
+#: measured (numpy's matmul, on a machine that may be busy) can be below what the engine timed
+#: reaches, and one such figure was 7470.7 ms against a measured 4892.5 ms.
+ROOFLINE_MEASURED_KIND = "projection from a peak measured on this host (not a bound), not a measurement"
 
 
 @dataclass(frozen=True)
@@ -294,8 +299,15 @@ class Roofline:
     gflop: float
     matrix_gflop: float
     megabytes: float
+    #: The projected time (the schema's name: a lower bound only where :attr:`is_bound`).
     lower_bound_ms: float
     by_op_ms: dict[str, float]
+
+    @property
+    def is_bound(self) -> bool:
+        """Whether the figure is a roofline lower bound (published peaks), not a projection
+        from a measured peak. A record's table also checks it against the latency measured."""
+        return self.kind == ROOFLINE_KIND
 
     def to_dict(self) -> dict[str, Any]:
         return _plain(self)

@@ -16,7 +16,7 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from .profiles import load_profile
+from .profiles import MEASURED_MODE, load_profile
 from .rate import RateRecord
 from .records import BenchRecord, Ratio, Roofline, Summary
 
@@ -78,11 +78,7 @@ def format_table(record: BenchRecord) -> str:
             lines.append(f"{ratio.text:<54}{record.ratios[ratio]:>8.3f}")
     p = record.projection
     if isinstance(p, Roofline):
-        lines.append(
-            f"roofline PROJECTION (not a measurement), {prof.name} {prof.mode} {p.precision}:"
-            f" {p.gflop:.1f} GFLOP, {p.megabytes:.0f} MB moved -> >= {p.lower_bound_ms:.1f} ms"
-            f" (peak {prof.peak_tflops or 0:.3g} TFLOPS, {prof.memory_gbs or 0:.3g} GB/s)"
-        )
+        lines.append(projection_line(record))
     mem = record.memory
     base_mem = mem.baseline
     lines.append(f"peak RSS: ours {mem.ours_peak_rss_mb:.0f} MB"
@@ -100,6 +96,28 @@ def format_table(record: BenchRecord) -> str:
                          f" label agreement with ours {100 * p.label_agreement:.2f} %, ours / peer"
                          f" {p.ours_over_peer_median_pair:.3f}, compile {p.compile_s:.1f} s, peak RSS {p.peak_rss_mb:.0f} MB")
     return "\n".join(lines)
+
+
+def projection_line(record: BenchRecord) -> str:
+    """The roofline line of a record's table. ``>= X ms`` (a bound) only at a profile's
+    published peaks and where no latency measured beside it is lower; otherwise the figure is
+    called a projection and, above a measured latency, says so (a peak measured on a busy
+    host, or by numpy for an engine with faster kernels, is no peak)."""
+    p, prof = record.projection, record.profile
+    assert isinstance(p, Roofline)
+    fastest = record.ours.min_ms
+    measured_peak = not p.is_bound or prof.mode == MEASURED_MODE  # records before the kind said so
+    above = p.lower_bound_ms > fastest
+    head = (f"roofline PROJECTION (not a measurement), {prof.name} {prof.mode} {p.precision}:"
+            f" {p.gflop:.1f} GFLOP, {p.megabytes:.0f} MB moved -> ")
+    peak = f"peak {prof.peak_tflops or 0:.3g} TFLOPS, {prof.memory_gbs or 0:.3g} GB/s"
+    if not measured_peak and not above:
+        return f"{head}>= {p.lower_bound_ms:.1f} ms ({peak})"
+    source = "a peak measured here" if measured_peak else "the profile's peak"
+    text = f"{head}{p.lower_bound_ms:.1f} ms projected from {source} ({peak}), not a bound"
+    if above:
+        text += f": above ours' fastest measured {fastest:.1f} ms, so that peak is below this host's"
+    return text
 
 
 def _fmt(v: float | None, spec: str = ".1f") -> str:

@@ -214,6 +214,39 @@ def test_no_projection_without_a_peak_for_the_precision():
     assert roofline([], Mode("m", fp32_tflops=0.2, memory_gbs=25.0, int8_tops=1.0), "int8").lower_bound_ms == 0
 
 
+def _projection_records():
+    here = Path(__file__).parent / "data" / "records"
+    return [BenchRecord.from_json(p.read_text()) for p in sorted([*bench.RESULTS.glob("*.json"), *here.glob("*.json")])
+            if '"lower_bound_ms"' in p.read_text()]
+
+
+def test_a_bound_is_never_printed_above_the_latency_beside_it():
+    """A roofline from a peak measured on a busy host printed '>= 7470.7 ms' beside a measured
+    4892.5 ms. Now: '>=' only at published peaks and never above ours' fastest run; a measured
+    peak's figure is called a projection ('not a bound'), and says where it is above."""
+    import dataclasses
+
+    from omniunet_bench.records import ROOFLINE_KIND, ROOFLINE_MEASURED_KIND
+
+    records = _projection_records()
+    assert any(r.profile.mode == "measured" for r in records) and any(r.profile.mode != "measured" for r in records)
+    for rec in records:
+        for ms in (rec.projection.lower_bound_ms, rec.ours.min_ms * 1.5, rec.ours.min_ms * 0.5):
+            r = dataclasses.replace(rec, projection=dataclasses.replace(rec.projection, lower_bound_ms=ms))
+            line = table.projection_line(r)
+            assert line in bench.format_table(r) and line.startswith("roofline PROJECTION (not a measurement)")
+            if ">=" in line:
+                assert ms <= r.ours.min_ms and r.profile.mode != "measured" and r.projection.is_bound
+            else:
+                assert "projected from" in line and "not a bound" in line
+                assert ("above ours' fastest measured" in line) == (ms > r.ours.min_ms)
+    # The record says it too: a measured peak makes a projection, a published one a bound.
+    assert roofline([], Mode("measured", fp32_tflops=0.2, memory_gbs=25.0)).kind == ROOFLINE_MEASURED_KIND
+    assert not roofline([], Mode("measured", fp32_tflops=0.2, memory_gbs=25.0)).is_bound
+    assert roofline([], load_profile("orin").mode()).kind == ROOFLINE_KIND
+    assert bench.measure_cpu_mode.__defaults__ and bench.measure_cpu_mode(256, 8, 2).peak_measured
+
+
 def test_readme_pipeline_example_at_the_small_size(small_onnx, capsys):
     """`omniunet-bench --device cpu --baseline torch --pipeline` on a 72x104 model: the
     built-in small rig serves the pipeline (it used to end in two nested tracebacks)."""
