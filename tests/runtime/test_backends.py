@@ -452,15 +452,23 @@ def test_the_announcement_reaches_stderr_without_logging_configured(untrained_on
     assert r.stderr.count("device auto: measuring ONNX Runtime and OpenVINO on untrained.onnx once") == 1, r.stderr
 
 
-def _garble_cached_blob(cache) -> tuple[Path, bytes]:
-    """Flip 100 000 bytes at 90 % of the one cached OpenVINO blob (weights, on this OpenVINO:
-    the blob still loads and gives other logits); its path and the garbled bytes."""
+def _garble_cached_blob(model, cache) -> tuple[Path, bytes]:
+    """Flip 100 000 bytes at 90 % of the one cached OpenVINO blob of ``model`` (weights, on
+    OpenVINO 2026.5: the blob still loads and gives other logits); its path and the garbled
+    bytes. Skips where this host's OpenVINO does not load the garbled blob at all (it
+    recompiles a blob it finds corrupt by itself: no case to test)."""
+    from omniunet_edge.backends.openvino import compile_model
+
     (blob,) = (cache / "openvino" / "compiled-f32").glob("*.blob")
     data = bytearray(blob.read_bytes())
     start = int(len(data) * 0.9)
     data[start:start + 100_000] = bytes(b ^ 0xFF for b in data[start:start + 100_000])
     blob.chmod(0o644)  # OpenVINO writes its blobs read-only
     blob.write_bytes(bytes(data))
+    compiled, _ = compile_model(openvino_plan(model, OpenVINOConfig()))
+    if not compiled.get_property("LOADED_FROM_CACHE"):
+        pytest.skip("this host's OpenVINO does not load the garbled blob (it recompiled it by itself)")
+    del compiled
     return blob, bytes(data)
 
 
@@ -471,13 +479,11 @@ def test_a_garbled_cached_blob_is_dropped_and_compiled_again(untrained_onnx, cac
     the model compiled once from the ONNX file, and that blob replaces the bad one; the
     measured choice goes on, and the next load takes the good blob from the cache."""
     _openvino_or_skip(untrained_onnx)
-    blob, garbled = _garble_cached_blob(cache)
+    blob, garbled = _garble_cached_blob(untrained_onnx, cache)
     monkeypatch.setattr(choice, "measure", _faster_openvino)
     caplog.set_level("WARNING")
     b = open_backend(untrained_onnx, "auto")
     suspect = _warnings(caplog, "is the suspect")
-    if not suspect:
-        pytest.skip("this host's OpenVINO refused (or did not use) the garbled blob itself")
     assert len(suspect) == 1 and suspect[0].startswith(
         f"OpenVINO's compiled-model cache {blob.parent} is the suspect: the cached compile of untrained.onnx failed"
         " (backend 'openvino' (f32) refused: OpenVINO's results on untrained.onnx differ")
@@ -494,12 +500,10 @@ def test_a_refusal_after_the_fresh_compile_is_real(untrained_onnx, small_onnx, c
     another network stands in), the fresh compile fails too: that refusal is raised, after
     one recompile."""
     _openvino_or_skip(untrained_onnx)
-    _garble_cached_blob(cache)
+    _garble_cached_blob(untrained_onnx, cache)
     caplog.set_level("WARNING")
     with pytest.raises(ProviderError) as err:
         OpenVINOBackend(untrained_onnx, reference=OnnxRuntimeBackend(small_onnx, "cpu"))
-    if not _warnings(caplog, "is the suspect"):
-        pytest.skip("this host's OpenVINO refused (or did not use) the garbled blob itself")
     assert str(err.value).startswith("backend 'openvino' (f32) refused: OpenVINO's results on untrained.onnx differ")
     assert len(_warnings(caplog, "is the suspect")) == 1 and len(_warnings(caplog, "replaced the cached")) == 1
 
