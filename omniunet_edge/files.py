@@ -6,7 +6,11 @@
   never more than ``cap + 1`` bytes are read.
 * :func:`open_regular` is its first half, for a reader that streams (a checkpoint).
 * :func:`write_atomic` writes to a temporary file beside the target and renames it into
-  place: a failure leaves no partial file and an older file of that name untouched.
+  place: a failure leaves no partial file and an older file of that name untouched, and
+  SIGINT/SIGTERM are held off while it runs, so an interruption never leaves its ``.tmp``.
+* :func:`signals_deferred` holds SIGINT and SIGTERM off for a block (a write and the record
+  that lists it), so that a signal lands before or after it, never inside;
+  :func:`deferring` makes a handler that cooperates with it (the CLIs' :func:`~omniunet_edge.cli.common.entry`).
 
 Failures are :class:`FileRefused`, whose ``reason`` completes a sentence about the file
 ("does not exist", "is not a regular file (a FIFO)", ...); each caller turns it into its
@@ -15,11 +19,14 @@ own error type with its own subject ("rgb file x.png", "calibration rig.json").
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import os
+import signal
 import stat
 import tempfile
-from collections.abc import Callable
+import threading
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import BinaryIO
 
@@ -101,15 +108,97 @@ def read_regular(path: str | Path, cap: int, *, allow_empty: bool = False) -> by
     return b"".join(chunks)
 
 
+#: The signals :func:`signals_deferred` holds off: Ctrl-C and ``kill``/systemd's stop.
+DEFERRED_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+class _Held:
+    """The state of :func:`signals_deferred` blocks under a :func:`deferring` handler."""
+
+    depth = 0
+    caught: list[int] = []
+
+
+def deferring(handler: Callable[[int, object], None]) -> Callable[[int, object], None]:
+    """A SIGINT/SIGTERM handler that runs ``handler(signum, frame)`` at once, except inside a
+    :func:`signals_deferred` block: then the signal is kept and ``handler`` runs as the
+    (outermost) block ends. Installed for the whole run, it makes those blocks exact: nothing
+    is swapped in or out around them, so no signal can slip between two handlers."""
+
+    def on_signal(signum: int, frame) -> None:
+        if _Held.depth:
+            _Held.caught.append(signum)
+            return
+        _Held.caught.clear()
+        handler(signum, frame)
+
+    on_signal.deferring = True  # type: ignore[attr-defined]
+    return on_signal
+
+
+@contextlib.contextmanager
+def signals_deferred() -> Iterator[None]:
+    """Hold SIGINT and SIGTERM off while the block runs; the first that arrived is handled
+    as it ends (its handler raising KeyboardInterrupt there, after the block). For a write and
+    the bookkeeping that names it (a map and its summary record), so that whatever stops the
+    run sees both or neither, and no temporary file is left behind.
+
+    Under :func:`deferring` handlers (the CLIs) the block only counts; otherwise its own
+    handlers are put in for the block and the previous ones back after it (a signal to a
+    previous ``SIG_DFL`` is sent again then). Outside the main thread, where Python runs no
+    signal handler, it does nothing."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = {s: signal.getsignal(s) for s in DEFERRED_SIGNALS}
+    if all(getattr(h, "deferring", False) for h in previous.values()):
+        _Held.depth += 1
+        try:
+            yield
+        finally:
+            _Held.depth -= 1
+            if not _Held.depth and _Held.caught:
+                signum = _Held.caught[0]
+                handler = signal.getsignal(signum)
+                if callable(handler):
+                    handler(signum, None)
+        return
+    caught: list[int] = []
+
+    def hold(signum: int, _frame) -> None:
+        caught.append(signum)
+
+    try:
+        for s, h in previous.items():
+            if h not in (signal.SIG_IGN, None):  # None: a handler not set from Python; left alone
+                signal.signal(s, hold)
+        yield
+    finally:
+        for s, h in previous.items():
+            if h is not None:
+                signal.signal(s, h)
+        if caught:
+            h = previous[caught[0]]
+            if callable(h):
+                h(caught[0], None)
+            elif h == signal.SIG_DFL:
+                os.kill(os.getpid(), caught[0])
+
+
 def write_atomic(path: str | Path, data: bytes | str | Callable[[BinaryIO], None]) -> Path:
     """Write ``data`` (bytes, text, or a function that writes into the open file) to a
     temporary file beside ``path`` with the mode a plain ``open()`` would give, then rename
-    it over ``path``.
+    it over ``path``; SIGINT and SIGTERM wait until it is done (:func:`signals_deferred`), so
+    an interruption leaves the old file or the new one and no temporary file.
 
     Raises:
         FileRefused: the folder does not exist, ``path`` is a folder, or the write failed.
     """
-    path = Path(path)
+    with signals_deferred():
+        return _write_atomic(Path(path), data)
+
+
+def _write_atomic(path: Path, data: bytes | str | Callable[[BinaryIO], None]) -> Path:
     if not path.parent.is_dir():
         raise FileRefused(f"cannot be written: folder {path.parent} does not exist")
     if path.is_dir():

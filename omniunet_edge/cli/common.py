@@ -38,34 +38,56 @@ class Terminated(KeyboardInterrupt):
     or ``.partial`` export is removed, as for any other failure."""
 
 
-def _terminate(signum, _frame) -> None:
-    raise Terminated()
-
-
 def entry(prog: str) -> Callable[[Callable[..., int]], Callable[..., int]]:
-    """Wrap a CLI's ``main(argv) -> int``: SIGTERM raises :class:`Terminated` while it runs
-    (the previous handler is restored after), and an interruption ends in one line on
-    stderr, exit 130 (Ctrl-C) or 143 (SIGTERM), after the cleanup, instead of a traceback.
-    ``omniunet-serve`` has its own drain and does not use this."""
+    """Wrap a CLI's ``main(argv) -> int``: SIGINT raises KeyboardInterrupt and SIGTERM
+    :class:`Terminated` while it runs, and an interruption ends in one line on stderr, exit
+    130 (Ctrl-C) or 143 (SIGTERM), after the cleanup, instead of a traceback.
+
+    The interruption path is immune to a second signal: from the first one on, SIGINT and
+    SIGTERM are ignored while the cleanup runs (the summary written, unfinished outputs
+    removed), so a second Ctrl-C 20 ms later cannot cut it short or print a traceback. The
+    handler defers to :func:`omniunet_edge.files.signals_deferred` blocks (a map and the
+    summary record naming it, any atomic write), so a signal never lands inside one. Run as
+    the process's entry point (``argv`` None: the console script, ``python -m``), SIGINT and
+    SIGTERM are then ignored (``SIG_IGN``, which the interpreter's shutdown keeps) until the
+    process exits, its status decided; called with ``argv`` (in-process, tests), the
+    previous handlers are restored after. A SIGINT ignored
+    when the run starts (``nohup``, a background job) stays ignored. ``omniunet-serve`` has
+    its own drain and does not use this."""
 
     def wrap(main: Callable[..., int]) -> Callable[..., int]:
         @functools.wraps(main)
         def run(argv: list[str] | None = None) -> int:
             import threading
 
-            previous = None
-            if threading.current_thread() is threading.main_thread():
-                previous = signal.signal(signal.SIGTERM, _terminate)
+            stopping = [False]
+
+            def interrupt(signum, _frame) -> None:
+                if stopping[0]:
+                    return  # a second signal, during the first one's cleanup or after the run
+                stopping[0] = True
+                raise Terminated() if signum == signal.SIGTERM else KeyboardInterrupt()
+
+            previous = {}
             try:
+                if threading.current_thread() is threading.main_thread():
+                    handler = files.deferring(interrupt)
+                    for sig in files.DEFERRED_SIGNALS:
+                        if sig == signal.SIGTERM or signal.getsignal(sig) is not signal.SIG_IGN:
+                            previous[sig] = signal.signal(sig, handler)
                 return main(argv)
             except KeyboardInterrupt as exc:
+                stopping[0] = True
                 term = isinstance(exc, Terminated)
                 print(f"{prog}: {'terminated (SIGTERM)' if term else 'interrupted'}; unfinished outputs removed"
                       " (a folder replay keeps its maps, its summary.json marked incomplete)", file=sys.stderr)
                 return 128 + (signal.SIGTERM if term else signal.SIGINT)
             finally:
-                if previous is not None:
-                    signal.signal(signal.SIGTERM, previous)
+                stopping[0] = True
+                for sig, old in previous.items():
+                    # As the entry point: ignored to the end; shutdown would reset a Python
+                    # handler to SIG_DFL, and a late second Ctrl-C would kill it (status -2).
+                    signal.signal(sig, old if argv is not None else signal.SIG_IGN)
 
         return run
 

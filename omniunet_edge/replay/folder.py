@@ -15,6 +15,11 @@ is refused is reported in the summary and skipped; it never ends the run. An ent
 no regular file (a FIFO, a dangling link, a symbolic link loop) is read, and so refused with
 that reason, never taken for a missing file; files that pair with no frame are named. The
 output must lie outside the input, and is written atomically (no partial ``summary.json``).
+
+The folder and its ``summary.json`` agree whenever SIGINT or SIGTERM stops a run: a frame's
+maps and its summary record are one step (:func:`~omniunet_edge.files.signals_deferred`),
+so every map the summary lists exists, every map there is listed, and no temporary file is
+left; maps an earlier run left under ids this run did not reach are removed and named.
 """
 
 from __future__ import annotations
@@ -32,7 +37,7 @@ import numpy as np
 
 from ..errors import InputError, OmniUnetError
 from ..eval.figure import side_by_side, stamp_untrained
-from ..files import FileRefused, check_output_place, entry_problem, within, write_atomic
+from ..files import FileRefused, check_output_place, entry_problem, signals_deferred, within, write_atomic
 from ..frames import LabelledSet, read_frame, read_mask
 
 RAW_FOLDERS = {"rgb": "rgb", "depth": "depth", "thermal": "thermal"}
@@ -281,7 +286,7 @@ def replay_folder(seg, root: str | Path, out_dir: str | Path, *, figures: bool =
     out.mkdir(parents=True, exist_ok=True)
     records: list[dict] = []
 
-    def summarise(complete: bool) -> dict:
+    def summarise(complete: bool, stale: list[str] = ()) -> dict:
         done = [r for r in records if "error" not in r]
         summary = {
             "source": str(folder.root), "layout": "baseprod" if folder.registered else "raw",
@@ -292,6 +297,7 @@ def replay_folder(seg, root: str | Path, out_dir: str | Path, *, figures: bool =
             "mean_total_ms": float(np.mean([r["timings_ms"]["total"] for r in done])) if done else None,
             "missing": {m: gone for m, gone in missing.items() if gone},
             "unused": notes,
+            **({"stale_removed": list(stale)} if stale else {}),
             "per_frame": records,
         }
         try:
@@ -300,6 +306,7 @@ def replay_folder(seg, root: str | Path, out_dir: str | Path, *, figures: bool =
             raise InputError(f"summary {out / 'summary.json'} {exc.reason}") from None
         return summary
 
+    finished = False
     try:
         for i in (progress(ids) if progress else ids):
             try:
@@ -307,40 +314,65 @@ def replay_folder(seg, root: str | Path, out_dir: str | Path, *, figures: bool =
                 run = seg.segment_registered if folder.registered else seg.segment
                 result = run(*frames)
                 mark = stamp_untrained if stamp else (lambda image: image)
-                _write_png(out / f"{i}.png", mark(result.colorize()))
+                images = {f"{i}.png": _encode_png(out / f"{i}.png", mark(result.colorize()))}
                 if figures:
                     mask = folder.mask(i)
                     gt = read_mask(mask, seg.info.classes) if mask is not None else None
-                    _write_png(out / f"{i}_figure.png",
-                               mark(side_by_side(seg.prepare(*frames, registered=folder.registered), result, gt)))
+                    images[f"{i}_figure.png"] = _encode_png(out / f"{i}_figure.png", mark(
+                        side_by_side(seg.prepare(*frames, registered=folder.registered), result, gt)))
+                record = {"id": i, "modalities": list(result.modalities), "flags": result.flags,
+                          "timings_ms": {k: round(v, 3) for k, v in result.timings.items()},
+                          "class_fractions": class_fractions(result)}
+                with signals_deferred():  # the maps and the record that lists them: both or neither
+                    try:
+                        for name, data in images.items():
+                            _write_file(out / name, data)
+                    except OmniUnetError:
+                        _remove_maps(out, i)  # a map without its figure: neither
+                        raise
+                    records.append(record)
             except OmniUnetError as exc:
-                # A map an earlier run left under this id is not this run's: removed, so the
-                # folder never shows a map for a frame this run skipped.
-                stale = [p.name for p in (out / f"{i}.png", out / f"{i}_figure.png") if p.is_file()]
-                for name in stale:
-                    (out / name).unlink(missing_ok=True)
-                records.append({"id": i, "error": str(exc), **({"stale_removed": stale} if stale else {})})
+                # A map an earlier run left under this id is not this run's (nor one of a
+                # figure that could not be written): removed, so the folder never shows a
+                # map for a frame this run skipped.
+                with signals_deferred():
+                    stale = _remove_maps(out, i)
+                    records.append({"id": i, "error": str(exc), **({"stale_removed": stale} if stale else {})})
                 continue
-            records.append({"id": i, "modalities": list(result.modalities), "flags": result.flags,
-                            "timings_ms": {k: round(v, 3) for k, v in result.timings.items()},
-                            "class_fractions": class_fractions(result)})
             if on_frame is not None:
                 on_frame(result, frames, folder.registered)
+        with signals_deferred():
+            summary = summarise(complete=True)
+            finished = True
     except BaseException:
         # Interrupted (Ctrl-C, SIGTERM) or a bug: the maps written so far are real, and the
-        # summary says which they are and that the run did not finish.
-        with contextlib.suppress(InputError):
-            summarise(complete=False)
+        # summary says which they are and that the run did not finish; an earlier run's
+        # maps under the ids not reached are removed, so the folder holds what it lists.
+        if not finished:
+            with signals_deferred(), contextlib.suppress(InputError):
+                stale = [name for i in ids[len(records):] for name in _remove_maps(out, i)]
+                summarise(complete=False, stale=stale)
         raise
-    summary = summarise(complete=True)
     return summary
 
 
-def _write_png(path: Path, rgb) -> None:
+def _remove_maps(out: Path, i: str) -> list[str]:
+    """Remove frame ``i``'s maps from ``out``; the names removed."""
+    stale = [p.name for p in (out / f"{i}.png", out / f"{i}_figure.png") if p.is_file()]
+    for name in stale:
+        (out / name).unlink(missing_ok=True)
+    return stale
+
+
+def _encode_png(path: Path, rgb) -> bytes:
     ok, data = cv2.imencode(".png", np.ascontiguousarray(rgb[..., ::-1]))
     if not ok:
         raise InputError(f"cannot encode {path}")
+    return data.tobytes()
+
+
+def _write_file(path: Path, data: bytes) -> None:
     try:
-        write_atomic(path, data.tobytes())
+        write_atomic(path, data)
     except FileRefused as exc:
         raise InputError(f"{path} {exc.reason}") from None
