@@ -182,6 +182,17 @@ def test_garbled_metadata(tmp_path, small_proto, key, value):
     refused(ModelError, Segmenter, tmp_path / "g.onnx", device="cpu", calibration=SMALL_CALIBRATION)
 
 
+@pytest.mark.parametrize("key", [contract.KEY_REFUSED_ENGINES, contract.KEY_PRECISION])
+def test_ten_megabytes_of_metadata_give_a_short_refusal(tmp_path, small_proto, key):
+    """A 10 MB metadata value (it gave a 10 MB ModelError): the refusal names the key and
+    quotes 200 characters of the value, with its length."""
+    value = json.dumps(["x" * 10_000_000]) if key == contract.KEY_REFUSED_ENGINES else "x" * 10_000_000
+    onnx.save(with_meta(small_proto, **{key: value}), tmp_path / "big.onnx")
+    msg = refused(ModelError, Segmenter, tmp_path / "big.onnx", device="cpu", calibration=SMALL_CALIBRATION)
+    repr_chars = 10_000_004 if key == contract.KEY_REFUSED_ENGINES else 10_000_002  # ['x...'] and 'x...'
+    assert key in msg and len(msg) < 1024 and f"... ({repr_chars} chars)" in msg, msg
+
+
 def test_metadata_lies_about_the_graph(tmp_path, small_proto):
     lie = {contract.KEY_INPUT_SIZE: "[720, 900]", contract.KEY_REGISTRATION_CROP: '{"columns": [200, 1100]}'}
     onnx.save(with_meta(small_proto, **lie), tmp_path / "lie.onnx")
