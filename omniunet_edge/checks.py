@@ -59,7 +59,7 @@ depth, so a depth frame switched off (or absent) leaves thermal unregistrable: f
 ``thermal_unregistrable_without_depth`` (thermal's own state, the one flag it gets), never
 ``thermal_constant``, which would blame the thermal camera.
 
-Over 300 lines because it is every check of every input in one place (forms, settings,
+Long because it is every check of every input in one place (forms, settings,
 whole-frame faults, unit heuristics, the output contract), so no stage trusts what it gets.
 """
 

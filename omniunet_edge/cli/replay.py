@@ -13,6 +13,7 @@ which to run without. Exit status 1 when a bag was damaged at the storage level
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from collections import Counter
 from pathlib import Path
@@ -87,6 +88,9 @@ def check_outputs(args: argparse.Namespace) -> None:
                          " --figure and --mask are for one frame")
     if args.frames is not None:
         check_output_dir(args.output, inputs=[args.frames])
+        _check_folder_name(args.output, "output folder", "a PNG per frame and summary.json")
+        if not args.overwrite:
+            _check_empty(args.output)
         source = args.frames
     else:
         from ..replay.bag import _rosbags
@@ -95,6 +99,7 @@ def check_outputs(args: argparse.Namespace) -> None:
 
         _rosbags()  # the extra, before the model loads
         check_output_bag(args.output, args.bag)
+        _check_folder_name(args.output, "output bag", "metadata.yaml and its storage file")
         resolve_topic("x", args.namespace)
         if "depth" not in args.modalities:
             raise InputError("--bag needs depth (the node pairs colour with depth): --modalities rgb,depth at least")
@@ -106,6 +111,8 @@ def check_outputs(args: argparse.Namespace) -> None:
             raise InputError(f"--video {args.video} is inside the output bag {args.output}: a bag folder holds the"
                              " bag alone; choose a path beside it")
         check_video_path(args.video)
+        if os.path.lexists(args.video) and not args.overwrite:
+            raise InputError(f"--video {args.video} exists already; give --overwrite to replace it, or name another")
     if args.bag is not None:
         from ..replay.bag import check_bag
 
@@ -114,6 +121,37 @@ def check_outputs(args: argparse.Namespace) -> None:
         from ..replay.folder import check_folder
 
         check_folder(args.frames, args.modalities)
+
+
+def _file_suffixes() -> frozenset[str]:
+    """Suffixes that name a file, never a folder: images, frames, arrays, videos, bag storage."""
+    from ..replay.bagfile import STORAGE_SUFFIXES
+    from ..replay.folder import FRAME_SUFFIXES
+    from ..replay.video import CODECS
+    from .common import IMAGE_OUTPUTS
+
+    return frozenset((*IMAGE_OUTPUTS, *FRAME_SUFFIXES, *CODECS, *STORAGE_SUFFIXES, ".npz", ".json", ".yaml"))
+
+
+def _check_folder_name(out: Path, what: str, holds: str) -> None:
+    """Refuse a new folder output named like a file (``-o out/x.png``: a folder x.png)."""
+    suffix = out.suffix.lower()
+    if suffix in _file_suffixes() and not out.is_dir():
+        raise InputError(f"{what} {out} is named like a {suffix} file, but it is written as a folder ({holds});"
+                         f" name a folder, e.g. {out.with_suffix('')}")
+
+
+def _check_empty(out: Path) -> None:
+    """Refuse an existing folder that holds anything: its maps and summary.json would be replaced."""
+    try:
+        names = sorted(os.listdir(out))
+    except FileNotFoundError:
+        return
+    except OSError as exc:
+        raise InputError(f"output folder {out} cannot be listed: {exc.strerror or exc}") from None
+    if names:
+        raise InputError(f"output folder {out} is not empty ({len(names)} entries, e.g. {names[0]}): its maps and"
+                         " summary.json would be replaced; give --overwrite to write into it, or name a new folder")
 
 
 def _topics(args: argparse.Namespace) -> dict[str, str]:

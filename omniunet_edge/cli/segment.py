@@ -91,6 +91,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--figure", type=Path, help="also write a side-by-side PNG: RGB, thermal, prediction (and --mask), legend")
     p.add_argument("--mask", type=Path, help="ground-truth mask for --figure (class-index or class-colour PNG)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (--frames, --bag)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="write into a non-empty --frames -o folder (its maps and summary.json of the same names"
+                   " are replaced) and replace an existing --video; without it both are refused (a one-frame -o"
+                   " file is always replaced; a bag output is always new)")
     replay.add_arguments(p)
     return p
 
@@ -185,7 +189,10 @@ def main(argv: list[str] | None = None) -> int:
             raise InputError(f"no calibration for a {seg.size[0]}x{seg.size[1]} model: give --calibration FILE (a rig"
                              " that crops to that size), or --registered for frames already registered and cropped")
         run = seg.segment_registered if args.registered else seg.segment
-        result = run(rgb, depth, thermal)
+        try:
+            result = run(rgb, depth, thermal)
+        except InputError as exc:
+            raise _registered_hint(exc, rgb, seg.size) if given and not args.registered else exc from None
         mark = stamp_untrained if seg.info.untrained else (lambda image: image)
         if args.overlay:
             base = rgb if args.registered or seg.calibration is None else rgb[:, seg.calibration.crop[0]:seg.calibration.crop[1]]
@@ -232,6 +239,15 @@ def _segmenter(model: Path, args: argparse.Namespace, calibration):
 
     return Segmenter(model, device=args.device, backend=args.backend, calibration=calibration or rig_for_model(model),
                      depth_scale=args.depth_scale, flush_denormals=OWN_PROCESS_FLUSH_DENORMALS)
+
+
+def _registered_hint(exc: InputError, rgb, size: tuple[int, int]) -> InputError:
+    """A raw-size refusal of frames that are the model's size says --registered: frames
+    already registered and cropped (BASEPROD's) are told from raw ones by that flag alone."""
+    if tuple(getattr(rgb, "shape", ())[:2]) != tuple(size):
+        return exc
+    return InputError(f"{exc}; a {size[0]}x{size[1]} frame is the model's input size: if the frames are already"
+                      " registered and cropped (the BASEPROD layout), give --registered")
 
 
 def _progress(items):
