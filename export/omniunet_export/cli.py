@@ -2,8 +2,9 @@
 
 Imports torch only after the arguments are parsed, so ``--help`` works without it.
 
-INT8 options (``--int8-search/--no-int8-search``, ``--int8-max-reverted``) pass through to
-:func:`precision.lower_precision` (see :mod:`int8`).
+INT8 options (``--int8-search/--no-int8-search``, ``--int8-max-reverted``, ``--int8-budget-s``)
+pass through to :func:`precision.lower_precision` (see :mod:`int8`). ``--min-agreement`` is a
+fraction (0.99 for 99 %), refused at parsing outside (0, 1].
 
 ``--calibration DIR`` is the deprecated spelling of ``--int8-frames DIR`` (kept for one
 release: it parses to the same option and prints one deprecation line on stderr).
@@ -22,6 +23,29 @@ from omniunet_edge.cli.common import entry, setup_logging
 from omniunet_edge.errors import OmniUnetError
 
 
+def _fraction(text: str) -> float:
+    """``--min-agreement``: a fraction in (0, 1] (:func:`precision.check_min_agreement`, the one rule)."""
+    try:
+        from .precision import check_min_agreement
+    except ImportError:  # no export extra: main says so once the arguments are parsed
+        return float(text)
+    try:
+        return check_min_agreement(float(text))  # type: ignore[return-value]
+    except (ValueError, OmniUnetError) as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _seconds(text: str) -> float:
+    """``--int8-budget-s``: seconds, at least 0 (``inf``: no budget)."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"seconds expected, got {text!r}") from None
+    if not v >= 0:
+        raise argparse.ArgumentTypeError(f"a budget is at least 0 seconds (inf: none), got {text}")
+    return v
+
+
 class _DeprecatedAlias(argparse.Action):
     """Stores like the option it stands for (same ``dest``) and warns once on stderr."""
 
@@ -36,6 +60,14 @@ class _DeprecatedAlias(argparse.Action):
             print(f"{parser.prog}: warning: {option_string} is deprecated and will be removed in the next"
                   f" release; use {self.replacement}", file=sys.stderr)
         setattr(namespace, self.dest, values)
+
+
+def _default_budget() -> str:
+    try:
+        from .int8 import DEFAULT_BUDGET_S  # onnx and numpy, not torch
+    except ImportError:
+        return "the export's"
+    return f"{DEFAULT_BUDGET_S:g}"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -60,12 +92,17 @@ def build_parser() -> argparse.ArgumentParser:
                    replacement="--int8-frames",
                    help="deprecated alias of --int8-frames, removed in the next release")
     p.add_argument("--int8-symmetric", action="store_true", help="INT8 activations with zero point 0 (TensorRT)")
-    p.add_argument("--min-agreement", type=float, help="label agreement with FP32 to require (default: int8 0.99, fp16 0.995)")
+    p.add_argument("--min-agreement", type=_fraction, metavar="FRACTION",
+                   help="label agreement with FP32 to require, a fraction in (0, 1]: 0.99 for 99 %%"
+                        " (default: int8 0.99, fp16 0.995)")
     p.add_argument("--int8-search", action=argparse.BooleanOptionalAction, default=True,
                    help="when the fully quantised INT8 graph misses --min-agreement, NNCF's accuracy control returns"
                         " the ops that cost most labels to FP32 until it holds (default: on)")
     p.add_argument("--int8-max-reverted", type=int, metavar="N",
                    help="at most N ops back in FP32 (default: half the quantised ones)")
+    p.add_argument("--int8-budget-s", type=_seconds, metavar="S",
+                   help="seconds the INT8 lowering (calibration and search) may take before the search stops with"
+                        " the best graph so far, which the gate takes or refuses (default: %s; inf: none)" % _default_budget())
     p.add_argument("--check-tensorrt", action="store_true",
                    help="report the graph's TensorRT 10 readiness (given an .onnx: check it only, no export)")
     p.add_argument(
@@ -116,6 +153,7 @@ def main(argv: list[str] | None = None) -> int:
             min_agreement=args.min_agreement,
             int8_search=args.int8_search,
             int8_max_reverted=args.int8_max_reverted,
+            int8_budget_s=args.int8_budget_s,
         )
     except OmniUnetError as exc:
         print(f"omniunet-export: {exc}", file=sys.stderr)

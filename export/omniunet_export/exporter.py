@@ -8,6 +8,9 @@ the file under ONNX Runtime against PyTorch before it is kept.
 The graph is traced from :class:`wrapper.SegmentationGraph`, which applies the fixed-size
 rewrites to an export-time view of the model; the model passed in is not changed (the
 verification's PyTorch baseline runs its one forward path), so nothing is undone afterwards.
+
+Long because the export is one sequence (checks, build, trace, graph check, verification,
+lowering) around one temporary file that only a whole success renames into place.
 """
 
 from __future__ import annotations
@@ -219,6 +222,7 @@ def export_onnx(
     calibration: str | Path | None = None,
     int8_search: bool = True,
     int8_max_reverted: int | None = None,
+    int8_budget_s: float | None = None,
 ) -> Path:
     """Export an OmniUnet checkpoint to one self-contained, verified ONNX file.
 
@@ -245,20 +249,26 @@ def export_onnx(
             graph is exported and verified first, the lower-precision one must then agree
             with it (see :mod:`precision`).
         int8_frames: folder of labelled frames (BASEPROD layout) to calibrate INT8 on and
-            to measure agreement on; default the synthetic scenes.
+            to measure agreement on; default the synthetic scenes. Checked before any work
+            (:func:`precision.check_int8_frames`: readable, of this size, at least two).
         int8_symmetric: INT8 activations with zero point 0 (for TensorRT).
-        min_agreement: label agreement the lowered graph must reach (default: 99 % INT8,
-            99.5 % FP16).
+        min_agreement: label agreement the lowered graph must reach, a fraction in (0, 1]
+            (0.99 for 99 %; default: 0.99 INT8, 0.995 FP16); checked before any work.
         calibration: deprecated alias of ``int8_frames`` (DeprecationWarning); removed in
             the next release.
         int8_search: when the fully quantised graph misses ``min_agreement``, NNCF's accuracy
             control returns the ops that cost most labels to FP32 (on by default; see :mod:`int8`).
         int8_max_reverted: at most this many ops back in FP32 (default: half the quantised ones).
+        int8_budget_s: seconds the INT8 lowering may take (calibration and search) before the
+            search stops with the best graph so far, which the gate then takes or refuses
+            (default :data:`int8.DEFAULT_BUDGET_S`; ``inf``: no budget).
 
     Raises:
         CheckpointError: the checkpoint cannot be loaded.
         ExportError: an output that cannot be written or would overwrite an input
-            (:func:`check_out_path`), or export, graph check or verification failed.
+            (:func:`check_out_path`), a ``min_agreement`` outside (0, 1], INT8 options or
+            ``int8_frames`` that cannot be used (all refused before any work), or export,
+            graph check or verification failed.
     """
     if calibration is not None:
         warnings.warn("export_onnx(calibration=...) is deprecated; use int8_frames=...", DeprecationWarning,
@@ -271,6 +281,11 @@ def export_onnx(
     if precision not in contract.PRECISIONS:
         raise ExportError(f"precision must be one of {contract.PRECISIONS}, got {precision!r}")
     check_out_path(out_path, checkpoint if isinstance(checkpoint, (str, Path)) else None, int8_frames)
+    if precision != "fp32":  # refused now, not after minutes of export
+        from .precision import check_lowering
+
+        min_agreement = check_lowering(precision, height, width, int8_frames=int8_frames, min_agreement=min_agreement,
+                                       int8_max_reverted=int8_max_reverted, int8_budget_s=int8_budget_s)
     if untrained:
         if checkpoint is not None:
             raise ExportError("give either a checkpoint or untrained=True, not both")
@@ -321,7 +336,7 @@ def export_onnx(
         if precision != "fp32":
             log.info("lowering to %s and checking label agreement with FP32", precision)
             _lower(tmp, info, precision, height, width, int8_frames, int8_symmetric, min_agreement,
-                   int8_search, int8_max_reverted)
+                   int8_search, int8_max_reverted, int8_budget_s)
         os.replace(tmp, out)
     finally:
         tmp.unlink(missing_ok=True)
@@ -330,7 +345,8 @@ def export_onnx(
 
 def _lower(path: Path, info: ModelInfo, precision: str, height: int, width: int,
            int8_frames: str | Path | None, int8_symmetric: bool, min_agreement: float | None,
-           int8_search: bool = True, int8_max_reverted: int | None = None) -> None:
+           int8_search: bool = True, int8_max_reverted: int | None = None,
+           int8_budget_s: float | None = None) -> None:
     """Replace the verified FP32 file at ``path`` by its ``precision`` graph, metadata kept,
     and log what its gate measured on which kernels (a first check: the device's
     ``omniunet-check`` against the FP32 export is the verdict that counts)."""
@@ -341,7 +357,8 @@ def _lower(path: Path, info: ModelInfo, precision: str, height: int, width: int,
         agreement = lower_precision(path, low, precision, height=height, width=width,
                                     int8_frames=Path(int8_frames) if int8_frames else None,
                                     int8_symmetric=int8_symmetric, min_agreement=min_agreement,
-                                    int8_search=int8_search, int8_max_reverted=int8_max_reverted)
+                                    int8_search=int8_search, int8_max_reverted=int8_max_reverted,
+                                    int8_budget_s=int8_budget_s)
         if agreement.int8 is not None:
             log.info("int8 gate: %.2f %% label agreement with FP32 on held-out frames, measured on %s; a first"
                      " check: run omniunet-check on the device against the FP32 export for the verdict",

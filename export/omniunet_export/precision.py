@@ -30,9 +30,9 @@ from omniunet_edge.errors import ExportError
 from .int8 import Int8Options, Int8Report, PerFrame, search_int8
 from .int8_graph import INT8_OPS, head_and_logits_nodes
 
-__all__ = ["INT8_OPS", "MIN_AGREEMENT", "Agreement", "Int8Options", "Int8Report", "convert_fp16",
-           "frame_source", "gate_frames", "label_agreement", "labelled_frames", "lower_precision", "quantize_int8",
-           "synthetic_frames"]
+__all__ = ["INT8_OPS", "MIN_AGREEMENT", "MIN_INT8_FRAMES", "Agreement", "Int8Options", "Int8Report",
+           "check_int8_frames", "check_lowering", "check_min_agreement", "convert_fp16", "frame_source", "gate_frames",
+           "label_agreement", "labelled_frames", "lower_precision", "quantize_int8", "synthetic_frames"]
 
 log = logging.getLogger(__name__)
 
@@ -44,6 +44,26 @@ FP16_KEEP = ["LayerNormalization", "Softmax", "ReduceMax", "ReduceSum", "ArgMax"
              "Resize"]
 
 Frame = tuple[np.ndarray, np.ndarray]  # (image (1, 5, H, W), modalities (3,))
+
+
+def check_min_agreement(value: float | None) -> float | None:
+    """``value`` (a label-agreement target given by the user) as a float, or None: it is a
+    fraction of the labels in (0, 1], 0.99 for 99 %, never a percentage.
+
+    Raises:
+        ExportError: outside (0, 1] (NaN included), or not a number; one line.
+    """
+    if value is None:
+        return None
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ExportError(f"min_agreement must be a number, a fraction in (0, 1] (0.99 for 99 %),"
+                          f" got {value!r}") from None
+    if not 0.0 < v <= 1.0:
+        hint = f"; for {v:g} % pass {v / 100:g}" if 1.0 < v <= 100.0 else ""
+        raise ExportError(f"min_agreement is a fraction of the labels in (0, 1] (0.99 for 99 %), got {v:g}{hint}")
+    return v
 
 
 def frame_source(model: Path, height: int, width: int):
@@ -73,24 +93,102 @@ def synthetic_frames(seg, seeds: Iterable[int]) -> list[Frame]:
     return frames
 
 
+#: The INT8 gate needs at least this many labelled frames: calibration and held-out ones.
+MIN_INT8_FRAMES = 2
+
+
+def _checked_files(ds, i: str, size: tuple[int, int]):
+    """(rgb, depth, thermal) of frame ``i`` of the labelled set ``ds``, each file checked
+    against the model's ``size`` (registered frames: every sensor on the model grid).
+
+    Raises:
+        InputError: a file unreadable, of another size or of a dtype the runtime refuses;
+            the message names the file and, for a size, the expected and the found one.
+    """
+    from omniunet_edge.checks import check_frame, check_rgb
+    from omniunet_edge.errors import InputError
+
+    h, w = size
+    rgb, depth, thermal = ds.frames(i)  # an unreadable file is named by the reader
+    for kind, arr, path in (("RGB", rgb, ds.rgb(i)), ("depth", depth, ds.depth(i)),
+                            ("thermal", thermal, ds.thermal(i))):
+        if arr is None:
+            continue
+        if arr.shape[:2] != (h, w):
+            raise InputError(f"{path}: the {kind} frame is {arr.shape[0]}x{arr.shape[1]}, expected {h}x{w}"
+                             " (the model's input size; registered frames)")
+        try:
+            if kind == "RGB":
+                check_rgb(arr, size)
+            else:
+                check_frame(kind, arr, size, floats_only=kind == "thermal")
+        except InputError as exc:
+            raise InputError(f"{path}: {exc}") from None
+    return rgb, depth, thermal
+
+
+def check_int8_frames(directory: Path, height: int, width: int) -> int:
+    """Check a folder of labelled frames (BASEPROD layout, the export's ``int8_frames``)
+    before any export work: it exists, every frame's files are readable and of the model's
+    ``height`` x ``width``, and it holds at least :data:`MIN_INT8_FRAMES`. Every file is read
+    (the gate reads them again: seconds, against minutes of export). Returns the frame count.
+
+    Raises:
+        ExportError: one line naming the folder or the file (and for a size, expected and found).
+    """
+    from omniunet_edge.errors import InputError
+    from omniunet_edge.frames import LabelledSet
+
+    ds = LabelledSet(Path(directory))
+    try:
+        ids = ds.ids()
+        for i in ids:
+            _checked_files(ds, i, (height, width))
+    except InputError as exc:
+        raise ExportError(f"int8 frames: {exc}") from None
+    if len(ids) < MIN_INT8_FRAMES:
+        raise ExportError(f"int8 frames: {directory}: need at least {MIN_INT8_FRAMES} frames (calibration and"
+                          f" held-out), found {len(ids)}")
+    return len(ids)
+
+
 def labelled_frames(seg, directory: Path, limit: int | None = None) -> list[Frame]:
     """Network inputs from a folder in the labelled BASEPROD layout (registered frames)."""
     from omniunet_edge.errors import InputError
     from omniunet_edge.frames import LabelledSet
 
     ds = LabelledSet(Path(directory))
-    h, w = seg.size
     frames = []
     try:
         for i in ds.ids()[:limit]:
-            rgb, depth, thermal = ds.frames(i)
-            if rgb.shape[:2] != (h, w):
-                raise InputError(f"calibration image {i} is {rgb.shape[0]}x{rgb.shape[1]}, the model {h}x{w}")
-            norm = seg.prepare(rgb, depth, thermal, registered=True)
+            rgb, depth, thermal = _checked_files(ds, i, seg.size)
+            try:
+                norm = seg.prepare(rgb, depth, thermal, registered=True)
+            except InputError as exc:
+                raise InputError(f"frame {i} ({ds.rgb(i)}): {exc}") from None
             frames.append((norm.image, norm.modalities))
     except InputError as exc:
-        raise ExportError(f"calibration frames: {exc}") from None
+        raise ExportError(f"int8 frames: {exc}") from None
     return frames
+
+
+def check_lowering(precision: str, height: int, width: int, *, int8_frames: Path | str | None = None,
+                   min_agreement: float | None = None, int8_max_reverted: int | None = None,
+                   int8_budget_s: float | None = None) -> float | None:
+    """What the export refuses before any work when it lowers to ``precision``: the agreement
+    target (:func:`check_min_agreement`, returned as a float), the INT8 options
+    (:class:`Int8Options`) and the frames folder (:func:`check_int8_frames`).
+
+    Raises:
+        ExportError: one line, as those say.
+    """
+    min_agreement = check_min_agreement(min_agreement)
+    if precision == "int8":
+        Int8Options(max_reverted=int8_max_reverted, **({} if int8_budget_s is None else {"budget_s": int8_budget_s}))
+    if int8_frames is not None:
+        n = check_int8_frames(Path(int8_frames), height, width)
+        log.info("int8 frames: %d in %s, readable and %dx%d", n, int8_frames, height, width)
+    return min_agreement
 
 
 @dataclass(frozen=True)
@@ -147,8 +245,9 @@ def gate_frames(fp32_path: Path, height: int, width: int,
     seg = frame_source(fp32_path, height, width)
     if int8_frames is not None:
         frames = labelled_frames(seg, int8_frames)
-        if len(frames) < 2:
-            raise ExportError(f"{int8_frames}: need at least 2 frames (calibration and held-out), found {len(frames)}")
+        if len(frames) < MIN_INT8_FRAMES:
+            raise ExportError(f"int8 frames: {int8_frames}: need at least {MIN_INT8_FRAMES} frames (calibration and"
+                              f" held-out), found {len(frames)}")
         n_held = max(1, len(frames) // 4)
         return frames[:-n_held], frames[-n_held:]
     return synthetic_frames(seg, range(8)), synthetic_frames(seg, range(100, 104))
@@ -157,7 +256,7 @@ def gate_frames(fp32_path: Path, height: int, width: int,
 def lower_precision(fp32_path: Path, out_path: Path, precision: str, *, height: int, width: int,
                     int8_frames: Path | None = None, int8_symmetric: bool = False,
                     min_agreement: float | None = None, int8_search: bool = True,
-                    int8_max_reverted: int | None = None) -> Agreement:
+                    int8_max_reverted: int | None = None, int8_budget_s: float | None = None) -> Agreement:
     """Write the ``precision`` ("int8" or "fp16") graph of a verified FP32 export and return
     its label agreement with the FP32 graph on held-out frames (for INT8 with the search's
     report, :attr:`Agreement.int8`).
@@ -165,20 +264,25 @@ def lower_precision(fp32_path: Path, out_path: Path, precision: str, *, height: 
     Calibration frames: :func:`gate_frames`.
 
     INT8 options (see :mod:`int8`): ``int8_search``: NNCF's accuracy control returns the
-    most costly ops to FP32 until the target holds; ``int8_max_reverted``: at most that many.
-    The INT8 file is written only where it meets the target.
+    most costly ops to FP32 until the target holds; ``int8_max_reverted``: at most that many;
+    ``int8_budget_s``: seconds the lowering may take before the search stops with the best graph
+    so far (default :data:`int8.DEFAULT_BUDGET_S`; ``inf``: none). The INT8 file is written only
+    where it meets the target.
 
     Raises:
-        ExportError: too few frames, or agreement below ``min_agreement`` (default
+        ExportError: ``min_agreement`` outside (0, 1] (:func:`check_min_agreement`), too few
+            frames, or agreement below ``min_agreement`` (default
             :data:`MIN_AGREEMENT`, the targets for the published architecture); for INT8 the
             one-line message names the quantiser, the kernels it was measured on, the search
             and the best agreement.
     """
     if precision not in MIN_AGREEMENT:
         raise ExportError(f"precision must be fp32, int8 or fp16, got {precision!r}")
+    min_agreement = check_min_agreement(min_agreement)
     need = MIN_AGREEMENT[precision] if min_agreement is None else min_agreement
-    options = Int8Options(search=int8_search, symmetric=int8_symmetric,
-                          max_reverted=int8_max_reverted) if precision == "int8" else None
+    budget = {} if int8_budget_s is None else {"budget_s": int8_budget_s}
+    options = Int8Options(search=int8_search, symmetric=int8_symmetric, max_reverted=int8_max_reverted,
+                          **budget) if precision == "int8" else None
     calib, held = gate_frames(fp32_path, height, width, int8_frames)
     report = None
     if precision == "int8":

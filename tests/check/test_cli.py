@@ -242,7 +242,7 @@ def test_users_frames_baseprod_layout_and_the_gates_quarter(small_onnx, tmp_path
     cv2.imwrite(str(root / "imgs" / "9.png"), np.zeros((10, 10, 3), np.uint8))  # wrong size: skipped
     q = tmp_path / "q.onnx"
     gate = precision.lower_precision(small_onnx, q, "int8", height=SMALL_SIZE[0], width=SMALL_SIZE[1],
-                                     int8_frames=baseprod(tmp_path / "calib", 4), min_agreement=0.0)
+                                     int8_frames=baseprod(tmp_path / "calib", 4), min_agreement=1e-9)
     report = tmp_path / "r.json"
     rc, out, err = check(capsys, q, "--device", "cpu", "--reference", small_onnx, "--frames", root,
                          "--iterations", "2", "--json", report)

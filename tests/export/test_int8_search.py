@@ -46,11 +46,12 @@ def frames(outlier_onnx):
     return gate_frames(outlier_onnx, H, W)
 
 
-def _run(outlier_onnx, frames, out, target, features=VNNI, **options):
+def _run(outlier_onnx, frames, out, target, features=VNNI, clock=None, **options):
     from omniunet_export.int8 import Int8Options, search_int8
 
     calib, held = frames
-    return search_int8(outlier_onnx, out, calib, held, target, Int8Options(**options), features=features)
+    seam = {} if clock is None else {"clock": clock}
+    return search_int8(outlier_onnx, out, calib, held, target, Int8Options(**options), features=features, **seam)
 
 
 @pytest.fixture(scope="module")
@@ -212,13 +213,13 @@ def test_refusal_writes_nothing_and_says_why_in_one_line(outlier_onnx, frames, t
     assert "7-bit weights" in r.weight_range and r.to_dict()["weights_only"]["mean"] == r.weights_only.mean
 
 
-def test_the_export_refuses_below_its_target_and_leaves_no_file(outlier_onnx, tmp_path):
+def test_the_export_refuses_below_its_target_and_leaves_no_file(outlier_onnx, tmp_path, monkeypatch):
     from omniunet_export import precision
 
     out = tmp_path / "q.onnx"
+    monkeypatch.setitem(precision.MIN_AGREEMENT, "int8", 1.0 + 1e-9)  # unreachable (a user's is in (0, 1])
     with pytest.raises(ExportError, match=r"^int8 graph agrees with FP32 on .*; at least 100\.00 % is required$"):
-        precision.lower_precision(outlier_onnx, out, "int8", height=H, width=W, min_agreement=1.0 + 1e-9,
-                                  int8_search=False)
+        precision.lower_precision(outlier_onnx, out, "int8", height=H, width=W, int8_search=False)
     assert not out.exists() and not list(tmp_path.iterdir())
 
 
@@ -244,6 +245,74 @@ def test_search_meets_its_target_or_refuses(met, outlier_onnx, frames, tmp_path)
     else:
         assert not out.exists() and "NNCF's accuracy control (up to 3 of " in r.refusal()
         assert "reached at best " in r.refusal()
+
+
+def _searched(outlier_onnx, frames, tmp_path, **options):
+    """A search toward 100 % (more than the fully quantised graph gives) under a budget."""
+    out = tmp_path / "q.onnx"
+    r = _run(outlier_onnx, frames, out, 1.0, max_reverted=3, measure_latency=False, **options)
+    if r.full.mean >= 1.0:
+        pytest.skip("the fully quantised graph agrees on every label here: nothing to search")
+    return r, out
+
+
+def test_a_spent_budget_stops_the_search_before_its_first_graph(outlier_onnx, frames, tmp_path):
+    """Budget 0: calibration and the fully quantised graph's measurement run (there is no graph
+    without them), then the search stops at its first step with the best graph so far (the
+    fully quantised one) and the gate refuses it, saying so in its one line."""
+    r, out = _searched(outlier_onnx, frames, tmp_path, budget_s=0.0)
+    assert r.searched and r.budget_exhausted and r.budget_s == 0.0
+    assert r.steps == r.ranked == 0 and r.trials == [r.full] and r.final is r.full
+    assert r.expected_steps > r.max_reverted == 3  # said when it started: ranking graphs and reverts
+    assert not r.met and not out.exists() and r.weights_only is None  # nothing measured past the budget
+    msg = r.refusal()
+    assert "\n" not in msg and f"stopped by its 0 s budget (--int8-budget-s) after 0 of about {r.expected_steps}" \
+        " graphs (0 ranked, 0 reverted)" in msg and msg.endswith("at least 100.00 % is required")
+    assert "best graph so far kept" in r.summary()
+    d = r.to_dict()
+    assert d["budget_exhausted"] is True and d["steps"] == 0 and d["expected_steps"] == r.expected_steps
+
+
+def test_the_budget_stops_the_search_within_one_step_and_counts(outlier_onnx, frames, tmp_path):
+    """A clock that ticks one second per reading (no wall clock): the search measures graphs
+    until its budget is spent, checks before each one, so it ends at most one step past the
+    budget, with every step counted."""
+    import itertools
+
+    ticks = itertools.count()
+    budget = 21.0
+    r, out = _searched(outlier_onnx, frames, tmp_path, budget_s=budget, clock=lambda: float(next(ticks)))
+    assert r.budget_exhausted and not r.met and not out.exists()
+    assert r.steps >= 1 and r.steps == r.ranked + len(r.trials) - 1 and r.steps < r.expected_steps
+    assert budget < r.stopped_at_s <= budget + r.longest_step_s  # the last step began within the budget
+    assert r.final is max(r.trials, key=lambda t: t.mean)  # the best graph measured on every frame
+    assert f"after {r.steps} of about {r.expected_steps} graphs ({r.ranked} ranked" in r.refusal()
+
+
+def test_the_budget_reaches_the_search_from_the_export_and_the_cli(outlier_onnx, tmp_path, monkeypatch):
+    from omniunet_export import cli, exporter, precision
+    from omniunet_export.int8 import DEFAULT_BUDGET_S, Int8Options
+
+    given = []
+
+    class Seen(Exception):
+        pass
+
+    def fake_search(fp32, out, calib, held, target, options):
+        given.append(options.budget_s)
+        raise Seen
+
+    monkeypatch.setattr(precision, "search_int8", fake_search)
+    for budget in (None, 7.0):
+        with pytest.raises(Seen):
+            precision.lower_precision(outlier_onnx, tmp_path / "q.onnx", "int8", height=H, width=W,
+                                      int8_budget_s=budget)
+    assert given == [DEFAULT_BUDGET_S, 7.0] and Int8Options().budget_s == DEFAULT_BUDGET_S
+    calls = []
+    monkeypatch.setattr(exporter, "export_onnx", lambda ckpt, out, **kw: calls.append(kw) or out.write_bytes(b"") or out)
+    base = ["--untrained", "--precision", "int8", "-o", str(tmp_path / "m.onnx")]
+    assert cli.main(base) == 0 and cli.main([*base, "--int8-budget-s", "90"]) == 0
+    assert [c["int8_budget_s"] for c in calls] == [None, 90.0]
 
 
 def test_weights_alone_keep_the_weights_and_drop_the_activations(met):

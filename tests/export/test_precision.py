@@ -21,10 +21,11 @@ def lowered(tmp_path_factory, small_state_dict):
 
     out = tmp_path_factory.mktemp("precision")
     h, w = SMALL_SIZE
-    # INT8 agreement is the host's kernels' (VNNI or not): the INT8 gate is opened here (0), so
-    # the graph's structure is what is tested; test_int8_search tests the gate.
+    # INT8 agreement is the host's kernels' (VNNI or not): the INT8 gate is opened here (1e-9, the
+    # least a target in (0, 1] asks), so the graph's structure is what is tested; test_int8_search
+    # tests the gate.
     return {p: export_onnx(small_state_dict, out / f"small_{p}.onnx", height=h, width=w, precision=p, verify=False,
-                           min_agreement=0.0 if p == "int8" else None)
+                           min_agreement=1e-9 if p == "int8" else None)
             for p in ("int8", "fp16")}
 
 
@@ -105,7 +106,7 @@ def test_int8_calibrated_on_a_users_frames(tmp_path, small_onnx, capsys):
         np.savetxt(tmp_path / "depths" / f"{k}d.csv", reg.crop(depth), delimiter=",", fmt="%.2f")
         np.savetxt(tmp_path / "thermals" / f"{k}t.csv", reg.register(s.thermal, depth), delimiter=",", fmt="%.2f")
     agreement = precision.lower_precision(small_onnx, tmp_path / "q.onnx", "int8", height=SMALL_SIZE[0],
-                                          width=SMALL_SIZE[1], int8_frames=tmp_path, min_agreement=0.0)
+                                          width=SMALL_SIZE[1], int8_frames=tmp_path, min_agreement=1e-9)
     assert len(agreement.per_frame) == 1 and (tmp_path / "q.onnx").is_file()
     held = precision.labelled_frames(precision.frame_source(small_onnx, *SMALL_SIZE), tmp_path)[-1:]
     assert precision.label_agreement(small_onnx, tmp_path / "q.onnx", held).per_frame == agreement.per_frame
@@ -116,7 +117,7 @@ def test_int8_calibrated_on_a_users_frames(tmp_path, small_onnx, capsys):
         precision.lower_precision(small_onnx, tmp_path / "q.onnx", "int8", height=SMALL_SIZE[0], width=SMALL_SIZE[1],
                                   int8_frames=tmp_path / "one")
     cv2.imwrite(str(tmp_path / "one" / "imgs" / "1.png"), np.zeros((10, 10, 3), np.uint8))
-    with pytest.raises(ExportError, match="calibration image 1 is 10x10"):
+    with pytest.raises(ExportError, match=r"^int8 frames: \S*1\.png: the RGB frame is 10x10, expected 72x104"):
         precision.lower_precision(small_onnx, tmp_path / "q.onnx", "int8", height=SMALL_SIZE[0], width=SMALL_SIZE[1],
                                   int8_frames=tmp_path / "one")
 
@@ -127,7 +128,7 @@ def test_int8_that_meets_its_target_is_not_searched(tmp_path, small_onnx):
     from omniunet_export import precision
 
     a = precision.lower_precision(small_onnx, tmp_path / "q.onnx", "int8", height=SMALL_SIZE[0], width=SMALL_SIZE[1],
-                                  min_agreement=0.0)
+                                  min_agreement=1e-9)
     r = a.int8
     assert r.searched and r.met and r.kept_nodes == () and r.trials == [r.full]
     assert a.per_frame == r.final.per_frame == r.full.per_frame
