@@ -105,8 +105,8 @@ class OnnxRuntimeBackend(Backend):
         check_instance("openvino", openvino, OpenVINOConfig)
         flush_denormals = check_flag("flush_denormals", flush_denormals)
         self.path = path = checked_path(model_path)
-        refuse_foreign(path)
         self.providers_requested = resolve_providers(device, available_providers())
+        refuse_foreign(path)
         so = ort.SessionOptions()
         self.threads = threads = threads or physical_cores()
         so.intra_op_num_threads = threads
