@@ -5,6 +5,8 @@ the tests that use them skip."""
 from __future__ import annotations
 
 import json
+import os
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -106,19 +108,60 @@ def small_model(small_config, small_state_dict):
     return m
 
 
-@pytest.fixture(scope="session")
-def small_onnx(tmp_path_factory, small_state_dict) -> Path:
-    """The reduced architecture with rule weights, exported at SMALL_SIZE."""
+#: Exports made elsewhere, for the torch-free jobs (Python 3.10, JetPack's; scripts/test-py310):
+#: with $OMNIUNET_TEST_MODELS naming a folder that :func:`write_prebuilt` filled (on the x86
+#: Python 3.11 venv, which has torch), ``small_onnx`` and ``tiny_720_onnx`` are copies of its
+#: files and no test exports; the tests that need torch itself skip as they do without it.
+PREBUILT = os.environ.get("OMNIUNET_TEST_MODELS")
+PREBUILT_FILES = {"small_onnx": "small.onnx", "tiny_720_onnx": "tiny720.onnx"}
+
+
+def _export_small(state_dict, out: Path) -> Path:
     from omniunet_export.exporter import export_onnx
 
     h, w = SMALL_SIZE
-    return export_onnx(small_state_dict, tmp_path_factory.mktemp("small") / "small.onnx", height=h, width=w)
+    return export_onnx(state_dict, out, height=h, width=w)
+
+
+def _export_tiny_720(config, out: Path) -> Path:
+    from omniunet_export.exporter import export_onnx
+
+    return export_onnx(None, out, untrained=True, untrained_config=config, verify=False)
+
+
+def write_prebuilt(folder: str | Path) -> None:
+    """Export the models of :data:`PREBUILT_FILES` into ``folder`` (needs torch)."""
+    import torch
+
+    from omniunet_export.model import OmniUnet, OmniUnetConfig
+    from omniunet_export.reference import rule_state_dict
+
+    torch.set_grad_enabled(False)
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    config = OmniUnetConfig(**SMALL)
+    _export_small(rule_state_dict(OmniUnet(config).state_dict()), folder / PREBUILT_FILES["small_onnx"])
+    _export_tiny_720(config, folder / PREBUILT_FILES["tiny_720_onnx"])
+
+
+def _prebuilt(fixture: str, tmp_path_factory) -> Path:
+    src = Path(PREBUILT) / PREBUILT_FILES[fixture]
+    if not src.is_file():
+        pytest.fail(f"$OMNIUNET_TEST_MODELS has no {src.name}: fill it with tests.conftest.write_prebuilt")
+    return Path(shutil.copy(src, tmp_path_factory.mktemp(fixture) / src.name))
 
 
 @pytest.fixture(scope="session")
-def tiny_720_onnx(tmp_path_factory, small_config) -> Path:
-    """The reduced architecture, untrained, at the MaRTA size 720x900 (for the harness)."""
-    from omniunet_export.exporter import export_onnx
+def small_onnx(request, tmp_path_factory) -> Path:
+    """The reduced architecture with rule weights, exported at SMALL_SIZE."""
+    if PREBUILT:
+        return _prebuilt("small_onnx", tmp_path_factory)
+    return _export_small(request.getfixturevalue("small_state_dict"), tmp_path_factory.mktemp("small") / "small.onnx")
 
-    out = tmp_path_factory.mktemp("tiny720") / "tiny720.onnx"
-    return export_onnx(None, out, untrained=True, untrained_config=small_config, verify=False)
+
+@pytest.fixture(scope="session")
+def tiny_720_onnx(request, tmp_path_factory) -> Path:
+    """The reduced architecture, untrained, at the MaRTA size 720x900 (for the harness)."""
+    if PREBUILT:
+        return _prebuilt("tiny_720_onnx", tmp_path_factory)
+    return _export_tiny_720(request.getfixturevalue("small_config"), tmp_path_factory.mktemp("tiny720") / "tiny720.onnx")

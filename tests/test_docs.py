@@ -139,6 +139,8 @@ def example_files(tmp_path_factory, small_onnx) -> Path:
 
 @pytest.mark.parametrize("block", RUN, ids=[b.name for b in RUN])
 def test_python_block_runs(block, example_files, tmp_path):
+    if re.search(r"^\s*(import torch|from omniunet_export)", block.code, re.M):
+        pytest.importorskip("torch", reason=f"{block.name} needs torch (the export extra)")
     for name in EXAMPLE_FILES:
         (tmp_path / name).symlink_to(example_files / name)
     proc = subprocess.run([sys.executable, "-c", block.code], cwd=tmp_path, capture_output=True, text=True,

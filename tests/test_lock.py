@@ -9,7 +9,10 @@ from pathlib import Path
 
 import pytest
 
-tomllib = pytest.importorskip("tomllib", reason="tomllib is Python 3.11's")
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10: the dev extra installs tomli
+    import tomli as tomllib
 packaging = pytest.importorskip("packaging.requirements", reason="packaging is not installed")
 from packaging.requirements import Requirement  # noqa: E402
 from packaging.utils import canonicalize_name  # noqa: E402
@@ -18,13 +21,13 @@ from packaging.version import Version  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _lock() -> dict[str, Version]:
+def _lock(name: str) -> dict[str, Version]:
     pins = {}
-    for line in (ROOT / "requirements" / "lock.txt").read_text().splitlines():
+    for line in (ROOT / "requirements" / name).read_text().splitlines():
         if line.strip() and not line.startswith("#"):
-            name, _, version = line.partition("==")
+            pkg, _, version = line.partition("==")
             assert version, f"lock line {line!r} is not a pin"
-            pins[canonicalize_name(name)] = Version(version)
+            pins[canonicalize_name(pkg)] = Version(version)
     return pins
 
 
@@ -33,18 +36,27 @@ def _setup_extras() -> list[str]:
     return re.search(r"^EXTRAS=(\S+)$", text, re.M).group(1).split(",")
 
 
-def test_the_lock_pins_every_requirement_inside_its_range():
+def _py310_extras() -> list[str]:
+    text = (ROOT / "scripts" / "test-py310").read_text()
+    return re.search(r"-e '\.\[([a-z,]+)\]'", text).group(1).split(",")
+
+
+@pytest.mark.parametrize("lock, python, extras", [
+    ("lock.txt", "3.11", _setup_extras()),       # scripts/setup, .ci/run
+    ("lock-py310.txt", "3.10", _py310_extras()),  # scripts/test-py310: JetPack 6's Python, no torch
+])
+def test_the_lock_pins_every_requirement_inside_its_range(lock, python, extras):
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
     reqs = [Requirement(r) for r in project["dependencies"]]
-    for extra in _setup_extras():
+    for extra in extras:
         reqs += [Requirement(r) for r in project["optional-dependencies"][extra]]
-    pins = _lock()
+    pins = _lock(lock)
     for req in reqs:
-        if canonicalize_name(req.name) == "omniunet-edge":
-            continue
         name = canonicalize_name(req.name)
-        assert name in pins, f"{req.name} is not in requirements/lock.txt"
-        assert req.specifier.contains(pins[name], prereleases=True), f"lock {name}=={pins[name]} is outside {req}"
+        if name == "omniunet-edge" or (req.marker and not req.marker.evaluate({"python_version": python})):
+            continue
+        assert name in pins, f"{req.name} is not in requirements/{lock}"
+        assert req.specifier.contains(pins[name], prereleases=True), f"{lock}: {name}=={pins[name]} is outside {req}"
         assert any(s.operator in ("<", "<=", "==") for s in req.specifier), f"{req} has no tested upper bound"
 
 
@@ -52,6 +64,7 @@ def test_setup_installs_from_the_lock():
     setup = (ROOT / "scripts" / "setup").read_text()
     installs = [line for line in setup.splitlines() if re.match(r"\s*pip install", line)]
     assert installs and all("-c requirements/lock.txt" in line for line in installs), installs
+    assert "-c requirements/lock-py310.txt" in (ROOT / "scripts" / "test-py310").read_text()
     assert "scripts/setup" in (ROOT / ".ci" / "run").read_text()
 
 

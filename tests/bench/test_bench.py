@@ -155,6 +155,7 @@ def test_published_network_counts_about_170_gflop(reference_onnx):
 
 
 def test_record_schema_table_and_format(tiny_720_onnx, tmp_path, monkeypatch):
+    pytest.importorskip("torch", reason="the torch-eager baseline needs torch")
     host = Host("test CPU", 2)
     opts = bench.Options(model=tiny_720_onnx, iterations=2, warmup=1, baseline="torch", pipeline=True, settle_s=0.0)
     rec = bench.run_benchmark(load_profile("cpu"), host, opts, ["--device", "cpu"])
@@ -250,6 +251,7 @@ def test_a_bound_is_never_printed_above_the_latency_beside_it():
 def test_readme_pipeline_example_at_the_small_size(small_onnx, capsys):
     """`omniunet-bench --device cpu --baseline torch --pipeline` on a 72x104 model: the
     built-in small rig serves the pipeline (it used to end in two nested tracebacks)."""
+    pytest.importorskip("torch", reason="the torch-eager baseline needs torch")
     rc = cli.main(["--device", "cpu", "--model", str(small_onnx), "--baseline", "torch", "--pipeline",
                    "--iterations", "1", "--warmup", "0", "--settle", "0"])
     out = capsys.readouterr().out

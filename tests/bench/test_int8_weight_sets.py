@@ -8,9 +8,11 @@ import json
 
 import pytest
 
-from omniunet_bench import plot, table
+pytest.importorskip("torch", reason="benchmarks/int8_weight_sets.py needs torch (the export extra)")
 
-from .scripts import load
+from omniunet_bench import plot, table  # noqa: E402
+
+from .scripts import load  # noqa: E402
 
 
 def _script():

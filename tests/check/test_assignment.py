@@ -13,7 +13,7 @@ import pytest
 from omniunet_edge import contract
 from omniunet_edge.check import assignment as assign
 from omniunet_edge.onnxfile import graph_op_types, metadata
-from omniunet_edge.check.run import open_session
+from omniunet_edge.check.run import has_assignment_api, open_session
 from omniunet_edge.check.verdict import FAILED, NOT_CHECKED, PASSED, judge
 from omniunet_edge.providers import CPU, CUDA, TENSORRT
 
@@ -95,11 +95,14 @@ def test_real_cpu_session_assignment_and_profile(small_onnx, tmp_path):
     s = open_session(small_onnx, [(CPU, {})])
     s.run(None, feeds)
     a = assign.session_assignment(s)
-    assert a is not None and set(a.counts) == {CPU} and a.counts[CPU] > 100
     graph = graph_op_types(small_onnx)
-    # Names are those of ONNX Runtime's optimised graph: most, not all, are the file's.
-    assert all(op for _, op in a.nodes[CPU]) and {n for n, _ in a.nodes[CPU]} & set(graph)
-    assert assign.fallback(a, CPU, graph).nodes == 0
+    if has_assignment_api():
+        assert a is not None and set(a.counts) == {CPU} and a.counts[CPU] > 100
+        # Names are those of ONNX Runtime's optimised graph: most, not all, are the file's.
+        assert all(op for _, op in a.nodes[CPU]) and {n for n, _ in a.nodes[CPU]} & set(graph)
+        assert assign.fallback(a, CPU, graph).nodes == 0
+    else:  # onnxruntime 1.23 (Python 3.10's newest) has no such API: the profile below tells instead
+        assert a is None
     p = open_session(small_onnx, [(CPU, {})], profile_dir=tmp_path)
     p.run(None, feeds)
     trace = assign.read_profile(p.end_profiling())

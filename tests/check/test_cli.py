@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 import pytest
 
-from omniunet_edge.check.run import SAMPLE_SEEDS, sample_inputs
+from omniunet_edge.check.run import SAMPLE_SEEDS, has_assignment_api, sample_inputs
 from omniunet_edge.check.verdict import CheckReport
 from omniunet_edge.cli.check import main
 from omniunet_edge.providers import CPU
@@ -108,7 +108,10 @@ def test_fp32_against_itself_on_the_cpu_is_not_verified_and_the_report_round_tri
     assert [f["id"] for f in d["frames"]] == [f"synthetic-{s}" for s in SAMPLE_SEEDS]
     assert d["providers"]["session"] == [CPU] and d["reference"]["same_file"]
     assert d["model"]["precision"] == "fp32" and d["model"]["size"] == list(SMALL_SIZE)
-    assert d["node_assignment"]["counts"][CPU] > 100 and d["node_assignment"]["fallback"]["nodes"] == 0
+    if has_assignment_api():  # onnxruntime >= 1.24 reports which provider ran each node
+        assert d["node_assignment"]["counts"][CPU] > 100 and d["node_assignment"]["fallback"]["nodes"] == 0
+    else:  # an older one (1.23: Python 3.10's newest) does not; on the CPU nothing is profiled for it
+        assert d["node_assignment"]["counts"] == {}
     assert d["timing"]["iterations"] == 5 and 0 < d["timing"]["warm_p50_ms"] <= d["timing"]["warm_p99_ms"]
     assert d["memory"]["peak_rss_mb"] > 0 and d["versions"]["onnxruntime"] and "cpu_model" in d["host"]
     assert isinstance(d["host"]["cpu"]["vnni"], bool) and d["host"]["cpu"]["int8_kernels"] in out
@@ -237,6 +240,7 @@ def baseprod(root: Path, n: int) -> Path:
 def test_users_frames_baseprod_layout_and_the_gates_quarter(small_onnx, tmp_path, capsys):
     """--frames in the BASEPROD layout: the last quarter is what the export gate holds out of
     --int8-frames DIR, and the check's figure on it is the gate's."""
+    pytest.importorskip("nncf", reason="the INT8 gate needs NNCF (the export extra)")
     precision = pytest.importorskip("omniunet_export.precision")
     root = baseprod(tmp_path / "set", 4)
     cv2.imwrite(str(root / "imgs" / "9.png"), np.zeros((10, 10, 3), np.uint8))  # wrong size: skipped

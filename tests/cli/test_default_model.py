@@ -21,6 +21,12 @@ from omniunet_edge.errors import ModelError
 
 
 @pytest.fixture
+def exporter():
+    """The real ``omniunet-export`` child needs the export extra."""
+    pytest.importorskip("torch", reason="the untrained export needs torch (the export extra)")
+
+
+@pytest.fixture
 def cache_dir(tmp_path, monkeypatch):
     monkeypatch.setenv("OMNIUNET_CACHE", str(tmp_path / "cache"))
     return tmp_path / "cache"
@@ -45,7 +51,7 @@ def test_without_torch_it_says_what_to_install(cache_dir, monkeypatch):
         common.default_model()
 
 
-def test_a_failed_export_is_one_line_naming_the_command(cache_dir, capfd):
+def test_a_failed_export_is_one_line_naming_the_command(exporter, cache_dir, capfd):
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
     dead.wait()  # a PID that no longer runs
     stale = cache.untrained_model_path(0, 9).with_name(f".omniunet_untrained_0x9.onnx.{dead.pid}.partial")
@@ -61,7 +67,7 @@ def test_a_failed_export_is_one_line_naming_the_command(cache_dir, capfd):
     assert running.read_bytes() == b"another export, still running"  # its process still runs
 
 
-def test_an_interrupted_export_leaves_no_partial_file(cache_dir):
+def test_an_interrupted_export_leaves_no_partial_file(exporter, cache_dir):
     """Ctrl-C while the child exports: the child is stopped with SIGTERM and removes its
     .partial file (hundreds of MB in the cache otherwise); the interruption goes on up.
 
@@ -99,7 +105,7 @@ def test_an_interrupted_export_leaves_no_partial_file(cache_dir):
     pytest.fail("three exports ended before their .partial file was seen")
 
 
-def test_the_export_command_makes_the_cached_model(cache_dir):
+def test_the_export_command_makes_the_cached_model(exporter, cache_dir):
     """The real child: the published architecture, untrained, at a small size (~400 MB of
     weights, about half a minute)."""
     path = common.default_model(64, 96)

@@ -62,7 +62,10 @@ def test_dockerfile_and_requirements():
     assert any(line.startswith("onnxruntime-gpu==") for line in reqs)
     assert not any(line.split("=")[0].split(">")[0] in ("torch", "onnxruntime") for line in reqs)
     # Every runtime dependency of the package is pinned for the Jetson too.
-    import tomllib
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # Python 3.10: the dev extra installs tomli
+        import tomli as tomllib
 
     deps = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
     names = {d.split(">")[0].split("=")[0].split("<")[0] for d in deps} - {"onnxruntime"}

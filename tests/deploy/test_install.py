@@ -8,7 +8,11 @@ from __future__ import annotations
 
 import subprocess
 import sys
-import tomllib
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10 (JetPack 6): the dev extra installs tomli
+    import tomli as tomllib
 from pathlib import Path
 
 import pytest

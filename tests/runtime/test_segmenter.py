@@ -14,6 +14,7 @@ import pytest
 from omniunet_edge import contract
 from omniunet_edge.calibration import MARTA
 from omniunet_edge.errors import InputError, ModelError, ProviderError
+from omniunet_edge.check.run import has_assignment_api
 from omniunet_edge.registration import Registrar
 from omniunet_edge.sample import synthetic_scene
 from omniunet_edge.segmenter import STAGES, Segmenter
@@ -251,7 +252,8 @@ def test_untrained_model_warns_once(tmp_path, small_config, caplog):
 def test_cpu_session_and_missing_gpu_provider(small_onnx):
     s = Segmenter(small_onnx, device="cpu", calibration=SMALL_CALIBRATION)
     assert s.providers == ["CPUExecutionProvider"]
-    assert set(s.node_assignment()) == {"CPUExecutionProvider"}
+    # onnxruntime 1.23 (Python 3.10's newest) cannot say which provider ran each node
+    assert set(s.node_assignment()) == ({"CPUExecutionProvider"} if has_assignment_api() else set())
     assert s.warmup() > 0
     import onnxruntime as ort
 
