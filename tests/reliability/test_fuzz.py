@@ -188,6 +188,10 @@ def corrupt(name, frame, fault, rng, fraction, sizes):
     return out, len(where[0])
 
 
+#: Faults that set the chosen pixels to one finite value: at a fraction of 1 the frame is constant.
+ONE_VALUE_FAULTS = ("negative_pixels", "absurd_pixels", "absurd_hot", "below_absolute_zero")
+
+
 def build_case(base, faults, invalid, seed, fraction, sizes) -> Case:
     rng = np.random.default_rng(seed)
     case = Case(frames={})
@@ -202,6 +206,9 @@ def build_case(base, faults, invalid, seed, fraction, sizes) -> Case:
             case.clean = False
             continue
         outcome = table[fault]
+        if fault in ONE_VALUE_FAULTS and count == np.asarray(frame).shape[0] * np.asarray(frame).shape[1]:
+            # every pixel set to the one finite value: a constant frame, and one fault, one flag
+            outcome, count = {f"{name}_frame_constant"}, None
         if outcome == "reject":
             case.reject = True
         elif outcome != "clean":
