@@ -157,7 +157,8 @@ def test_the_readme_is_under_12_kb():
 
 
 def test_the_readme_keeps_the_ci_command():
-    """The fresh-machine test command is the one .ci/run runs, byte for byte."""
-    ci = (ROOT / ".ci" / "run").read_text(encoding="utf-8").strip().splitlines()[-1]
-    assert ci == "scripts/setup && .venv/bin/python -m pytest -q"
+    """The fresh-machine test command is the one .ci/run runs, byte for byte (a line of its
+    own; the Python 3.10 job, scripts/test-py310, follows it)."""
+    ci = "scripts/setup && .venv/bin/python -m pytest -q"
+    assert ci in (ROOT / ".ci" / "run").read_text(encoding="utf-8").splitlines()
     assert ci + "                # tests (exactly what .ci/run runs)" in README.read_text(encoding="utf-8")
