@@ -39,6 +39,10 @@ class Pool:
     def __init__(self, model: str | Path, settings: dict, workers: int, *, cpus_per_worker: float = 1,
                  gpus_per_worker: float = 0) -> None:
         r = ray()
+        total = float(r.cluster_resources().get("CPU", 0))
+        if workers * cpus_per_worker > total:
+            raise FleetError(f"{workers} workers of {cpus_per_worker:g} CPUs need {workers * cpus_per_worker:g}; the"
+                             f" Ray cluster has {total:g}: give fewer --workers or --cpus-per-worker")
         self.model, self.settings = str(model), dict(settings)
         self._cls = r.remote(num_cpus=cpus_per_worker, num_gpus=gpus_per_worker, max_restarts=MAX_RESTARTS,
                              max_task_retries=MAX_TASK_RETRIES)(Worker)
