@@ -105,13 +105,13 @@ def connect(address: str | None = None, *, num_cpus: int | None = None) -> Clust
     env: dict[str, str | None] = {}
     if address is None:
         wanted = {LOOPBACK_ENV: "0"}
-        if AUTH_MODE_ENV not in os.environ and AUTH_TOKEN_ENV not in os.environ:
+        if "ray" in sys.modules:  # its settings were read at import: Ray's own default token (~/.ray)
+            log.warning("Ray was imported before the local instance was set up: it may listen beyond loopback")
+        elif AUTH_MODE_ENV not in os.environ and AUTH_TOKEN_ENV not in os.environ:
             wanted.update({AUTH_MODE_ENV: "token", AUTH_TOKEN_ENV: secrets.token_hex(32)})
         for k, v in wanted.items():
             env[k] = os.environ.get(k)
             os.environ[k] = v
-        if "ray" in sys.modules:
-            log.warning("Ray was imported before the local instance was set up: it may listen beyond loopback")
     r = ray()
     kwargs = dict(include_dashboard=False, logging_level=logging.WARNING, log_to_driver=False)
     if address is None:
