@@ -250,7 +250,9 @@ def export_onnx(
             with it (see :mod:`precision`).
         int8_frames: folder of labelled frames (BASEPROD layout) to calibrate INT8 on and
             to measure agreement on; default the synthetic scenes. Checked before any work
-            (:func:`precision.check_int8_frames`: readable, of this size, at least two).
+            (:func:`precision.check_int8_frames`: readable, of this size, at least two), and
+            refused where they carry no evidence for the model's sensors
+            (:func:`precision.refuse_empty_evidence`: identical frames, a sensor that never varies).
         int8_symmetric: INT8 activations with zero point 0 (for TensorRT).
         min_agreement: label agreement the lowered graph must reach, a fraction in (0, 1]
             (0.99 for 99 %; default: 0.99 INT8, 0.995 FP16); checked before any work.
@@ -284,8 +286,9 @@ def export_onnx(
     if precision != "fp32":  # refused now, not after minutes of export
         from .precision import check_lowering
 
-        min_agreement = check_lowering(precision, height, width, int8_frames=int8_frames, min_agreement=min_agreement,
-                                       int8_max_reverted=int8_max_reverted, int8_budget_s=int8_budget_s)
+        min_agreement, evidence = check_lowering(precision, height, width, int8_frames=int8_frames,
+                                                 min_agreement=min_agreement, int8_max_reverted=int8_max_reverted,
+                                                 int8_budget_s=int8_budget_s)
     if untrained:
         if checkpoint is not None:
             raise ExportError("give either a checkpoint or untrained=True, not both")
@@ -296,6 +299,10 @@ def export_onnx(
         loaded = load_checkpoint(checkpoint, extra_modality=extra_modality)
         model, sha = loaded.model, loaded.sha256
     cfg = model.cfg
+    if precision != "fp32" and evidence is not None:  # seconds in, before the export's minutes
+        from .precision import refuse_empty_evidence
+
+        refuse_empty_evidence(int8_frames, evidence, cfg.modalities)
     info = ModelInfo(
         contract_version=contract.CONTRACT_VERSION,
         height=height,

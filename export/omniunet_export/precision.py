@@ -26,12 +26,13 @@ import onnx
 
 from omniunet_edge import contract
 from omniunet_edge.errors import ExportError
+from omniunet_edge.evidence import FrameEvidence, frame_evidence
 
 from .int8 import Int8Options, Int8Report, PerFrame, search_int8
 from .int8_graph import INT8_OPS, head_and_logits_nodes
 
 __all__ = ["INT8_OPS", "MIN_AGREEMENT", "MIN_INT8_FRAMES", "Agreement", "Int8Options", "Int8Report",
-           "check_int8_frames", "check_lowering", "check_min_agreement", "convert_fp16", "frame_source", "gate_frames",
+           "check_int8_frames", "check_lowering", "refuse_empty_evidence", "check_min_agreement", "convert_fp16", "frame_source", "gate_frames",
            "label_agreement", "labelled_frames", "lower_precision", "quantize_int8", "synthetic_frames"]
 
 log = logging.getLogger(__name__)
@@ -127,11 +128,13 @@ def _checked_files(ds, i: str, size: tuple[int, int]):
     return rgb, depth, thermal
 
 
-def check_int8_frames(directory: Path, height: int, width: int) -> int:
+def check_int8_frames(directory: Path, height: int, width: int) -> tuple[int, FrameEvidence]:
     """Check a folder of labelled frames (BASEPROD layout, the export's ``int8_frames``)
     before any export work: it exists, every frame's files are readable and of the model's
     ``height`` x ``width``, and it holds at least :data:`MIN_INT8_FRAMES`. Every file is read
-    (the gate reads them again: seconds, against minutes of export). Returns the frame count.
+    (the gate reads them again: seconds, against minutes of export). Returns the frame count
+    and what the frames carry (:func:`omniunet_edge.evidence.frame_evidence`, on every other
+    pixel), for the export to refuse once it knows the sensors its model reads.
 
     Raises:
         ExportError: one line naming the folder or the file (and for a size, expected and found).
@@ -140,16 +143,34 @@ def check_int8_frames(directory: Path, height: int, width: int) -> int:
     from omniunet_edge.frames import LabelledSet
 
     ds = LabelledSet(Path(directory))
+    seen = []
     try:
         ids = ds.ids()
         for i in ids:
-            _checked_files(ds, i, (height, width))
+            rgb, depth, thermal = _checked_files(ds, i, (height, width))
+            seen.append({k: None if a is None else np.ascontiguousarray(np.asarray(a)[::2, ::2])
+                         for k, a in (("rgb", rgb), ("depth", depth), ("thermal", thermal))})
     except InputError as exc:
         raise ExportError(f"int8 frames: {exc}") from None
     if len(ids) < MIN_INT8_FRAMES:
         raise ExportError(f"int8 frames: {directory}: need at least {MIN_INT8_FRAMES} frames (calibration and"
                           f" held-out), found {len(ids)}")
-    return len(ids)
+    return len(ids), frame_evidence(seen)
+
+
+def refuse_empty_evidence(directory: Path | str, evidence: FrameEvidence, modalities: Sequence[str]) -> None:
+    """The gate's frames must carry information for the sensors the model reads
+    (:meth:`FrameEvidence.refusal`): agreement on identical or blank frames, or on a sensor
+    that never varied, is no evidence.
+
+    Raises:
+        ExportError: one line with the per-sensor counts.
+    """
+    why = evidence.refusal(modalities)
+    if why:
+        raise ExportError(f"int8 frames: {directory}: {why}; give frames of real, varied scenes with every sensor"
+                          f" the model reads ({', '.join(modalities)}), or no --int8-frames for the built-in scenes")
+    log.info("int8 frames: %s: %s", directory, evidence.summary())
 
 
 def labelled_frames(seg, directory: Path, limit: int | None = None) -> list[Frame]:
@@ -174,10 +195,11 @@ def labelled_frames(seg, directory: Path, limit: int | None = None) -> list[Fram
 
 def check_lowering(precision: str, height: int, width: int, *, int8_frames: Path | str | None = None,
                    min_agreement: float | None = None, int8_max_reverted: int | None = None,
-                   int8_budget_s: float | None = None) -> float | None:
+                   int8_budget_s: float | None = None) -> tuple[float | None, FrameEvidence | None]:
     """What the export refuses before any work when it lowers to ``precision``: the agreement
     target (:func:`check_min_agreement`, returned as a float), the INT8 options
-    (:class:`Int8Options`) and the frames folder (:func:`check_int8_frames`).
+    (:class:`Int8Options`) and the frames folder (:func:`check_int8_frames`; what its frames
+    carry is returned, for :func:`refuse_empty_evidence` once the model's sensors are known).
 
     Raises:
         ExportError: one line, as those say.
@@ -185,10 +207,11 @@ def check_lowering(precision: str, height: int, width: int, *, int8_frames: Path
     min_agreement = check_min_agreement(min_agreement)
     if precision == "int8":
         Int8Options(max_reverted=int8_max_reverted, **({} if int8_budget_s is None else {"budget_s": int8_budget_s}))
+    evidence = None
     if int8_frames is not None:
-        n = check_int8_frames(Path(int8_frames), height, width)
+        n, evidence = check_int8_frames(Path(int8_frames), height, width)
         log.info("int8 frames: %d in %s, readable and %dx%d", n, int8_frames, height, width)
-    return min_agreement
+    return min_agreement, evidence
 
 
 @dataclass(frozen=True)

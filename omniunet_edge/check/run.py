@@ -45,6 +45,7 @@ from .. import contract
 from ..calibration import Calibration
 from ..contract import ModelInfo, sha256_file
 from ..errors import InputError, ModelError, OmniUnetError, one_line
+from ..evidence import FrameEvidence, frame_evidence, map_information
 from ..memory import peak_rss_mb
 from ..providers import CPU, TensorRTConfig, physical_cores
 from . import assignment as assign
@@ -145,8 +146,10 @@ def sample_inputs(seg) -> list[Input]:
     return out
 
 
-def folder_inputs(seg, root: Path, limit: int | None = None) -> tuple[list[Input], list[dict], bool]:
-    """The user's frames: (inputs, skipped frames with their reason, registered layout?).
+def folder_inputs(seg, root: Path, limit: int | None = None
+                  ) -> tuple[list[Input], list[dict], bool, FrameEvidence]:
+    """The user's frames: (inputs, skipped frames with their reason, registered layout?, what
+    the used frames carry: :func:`omniunet_edge.evidence.frame_evidence` on every other pixel).
 
     Raises:
         InputError: not a folder of either layout, or no frames.
@@ -155,7 +158,7 @@ def folder_inputs(seg, root: Path, limit: int | None = None) -> tuple[list[Input
     from ..replay.folder import FrameFolder
 
     folder = FrameFolder.open(root)
-    inputs, skipped = [], []
+    inputs, skipped, seen = [], [], []
     for i in folder.ids()[:limit]:
         try:
             rgb, depth, thermal = folder.frames(i)
@@ -164,7 +167,9 @@ def folder_inputs(seg, root: Path, limit: int | None = None) -> tuple[list[Input
             skipped.append({"id": i, "reason": one_line(str(exc), 300)})
             continue
         inputs.append(("frames", i, norm.image, norm.modalities))
-    return inputs, skipped, folder.registered
+        seen.append({k: None if a is None else np.ascontiguousarray(np.asarray(a)[::2, ::2])
+                     for k, a in (("rgb", rgb), ("depth", depth), ("thermal", thermal))})
+    return inputs, skipped, folder.registered, frame_evidence(seen)
 
 
 # -- the check ------------------------------------------------------------------------------
@@ -236,18 +241,27 @@ def run_check(opts: CheckOptions, *, host_root: Path = Path("/")) -> CheckReport
     inputs = sample_inputs(seg)
     skipped: list[dict] = []
     registered = False
+    evidence = None
     if opts.frames is not None:
-        user, skipped, registered = folder_inputs(seg, Path(opts.frames), opts.frames_limit)
+        user, skipped, registered, evidence = folder_inputs(seg, Path(opts.frames), opts.frames_limit)
         inputs += user
 
     names = [c.name for c in info.classes]
     frames: list[FrameFigures] = []
     first_run_ms = None
+    # What the model's maps carry, over every frame (the trained criterion): labels and confidence.
+    label_counts = np.zeros(info.n_classes, np.int64)
+    conf_sum = conf_sq = conf_n = 0.0
     for source, fid, image, mods in inputs:
         t0 = time.perf_counter()
         labels, conf = seg.session.run(image, mods)
         ms = (time.perf_counter() - t0) * 1e3
         first_run_ms = ms if first_run_ms is None else first_run_ms
+        lab = np.asarray(labels).reshape(-1)
+        label_counts += np.bincount(lab[lab < info.n_classes], minlength=info.n_classes)[:info.n_classes]
+        c = np.asarray(conf, np.float64).reshape(-1)
+        c = c[np.isfinite(c)]
+        conf_sum, conf_sq, conf_n = conf_sum + c.sum(), conf_sq + np.square(c).sum(), conf_n + c.size
         fault = seg.session.output_fault(labels, conf)
         logits = _run(seg.session, [contract.OUTPUT_LOGITS], image, mods, "model under test")[0]
         r_logits, r_labels, r_conf = _run(ref, list(contract.OUTPUT_NAMES), image, mods, "reference")
@@ -307,6 +321,12 @@ def run_check(opts: CheckOptions, *, host_root: Path = Path("/")) -> CheckReport
               "what": "this process: the model under test and the CPU reference"}
 
     summary = summarise(frames, names)
+    conf_mean = float(conf_sum / conf_n) if conf_n else None
+    conf_std = float(np.sqrt(max(conf_sq / conf_n - conf_mean ** 2, 0.0))) if conf_n else None
+    summary["maps"] = {"what": "the model under test's labels and finite confidence over every frame checked",
+                       "label_pixels": [int(v) for v in label_counts], "confidence_mean": conf_mean,
+                       "confidence_std": conf_std,
+                       "no_information": map_information(label_counts, conf_mean, conf_std)}
     mean, worst = _agreement([f for f in frames if f.source == "sample"])
     summary["gate_comparable"] = {
         "what": f"synthetic scenes {SAMPLE_SEEDS[0]}-{SAMPLE_SEEDS[-1]}, the export gate's held-out frames"
@@ -326,11 +346,14 @@ def run_check(opts: CheckOptions, *, host_root: Path = Path("/")) -> CheckReport
     self_reference = primary == CPU and model_dict["sha256"] == ref_dict["sha256"]
     frames_given = None if opts.frames is None else {
         "folder": str(opts.frames), "used": sum(1 for f in frames if f.source == "frames"), "skipped": len(skipped),
-        "first_reason": skipped[0]["reason"] if skipped else None}
+        "first_reason": skipped[0]["reason"] if skipped else None,
+        "evidence": evidence.to_dict(), "evidence_summary": evidence.summary(),
+        "no_evidence": evidence.refusal(info.modalities) if evidence.frames else None}
     criteria = judge(summary, precision=info.precision, primary=primary,
                      fallback=fb.to_dict() if fb is not None else None, fallback_known=fb is not None,
                      latency_p99_ms=timing["warm_p99_ms"], budget_ms=opts.budget_ms, trt_fp16=trt_fp16,
-                     untrained=info.untrained, self_reference=self_reference, frames=frames_given)
+                     untrained=info.untrained, self_reference=self_reference, frames=frames_given,
+                     no_information=summary["maps"]["no_information"])
     import onnxruntime as ort
 
     return CheckReport(

@@ -9,15 +9,20 @@ the reference's own provider (the CPU), where agreement is 100 % by construction
 ============ ==========================================================================
 criterion    fails when
 ============ ==========================================================================
-trained      the export's metadata marks it UNTRAINED (seeded random weights): never fit to
-             fly. Only the flag is read: the weights themselves are not judged
+trained      the export's metadata marks it UNTRAINED (seeded random weights), or its maps
+             on the check's frames carry no information (a near-uniform softmax, confidence
+             that never varies, one label everywhere: :func:`omniunet_edge.evidence.
+             map_information`, what weights that learned nothing give): never fit to fly.
+             Whether trained maps are *right* is not judged (``omniunet-eval`` scores that)
 agreement    mean label agreement with the CPU FP32 reference (mean of the per-frame
              agreements, as the export gate computes it) below the precision's threshold:
              99.9 % FP32, 99.5 % FP16, 99 % INT8 (the export gate's). Under TensorRT with
              FP16 on (the default TensorRTConfig), an FP32 graph is held to the FP16
              threshold: TensorRT runs it in FP16. *Not measured* (never passed) where the
              model is its own reference on the CPU provider.
-frames       ``--frames`` was given and none of its frames could be used
+frames       ``--frames`` was given and none of its frames could be used, or the ones used
+             carry no information (fewer than two distinct frames, a sensor the model reads
+             that never varied: :mod:`omniunet_edge.evidence`)
 finite       any NaN/inf in the model under test's logits or confidence, or in the
              reference's (then the comparison means nothing)
 contract     labels >= the class count or confidence outside [0, 1] on any frame
@@ -83,18 +88,28 @@ def _pct(x: float) -> str:
 
 def judge(summary: dict, *, precision: str, primary: str, fallback: dict | None, fallback_known: bool,
           latency_p99_ms: float | None, budget_ms: float | None, trt_fp16: bool = True,
-          untrained: bool = False, self_reference: bool = False, frames: dict | None = None) -> list[Criterion]:
+          untrained: bool = False, self_reference: bool = False, frames: dict | None = None,
+          no_information: str | None = None) -> list[Criterion]:
     """The criteria from the figures (:func:`compare.summarise`), the fallback
     (:meth:`assignment.Fallback.to_dict`) and the warm latency.
 
     ``untrained``: the model's metadata marks it UNTRAINED. ``self_reference``: the
     reference is the model's own file (same SHA-256) and the model runs on the reference's
     CPU provider, so agreement is not measured. ``frames``: ``{"folder", "used", "skipped",
-    "first_reason"}`` where ``--frames`` was given, else None."""
-    out = [Criterion("trained", FAILED, "UNTRAINED export (seeded random weights): its maps are meaningless, never"
-                     " fit to fly; export a trained checkpoint") if untrained else
-           Criterion("trained", PASSED, "not marked UNTRAINED in its metadata (the weights themselves are not"
-                     " judged)")]
+    "first_reason", "no_evidence"}`` where ``--frames`` was given, else None (``no_evidence``:
+    why the used frames carry no information, :meth:`evidence.FrameEvidence.refusal`).
+    ``no_information``: why the model's maps carry no information on the check's frames
+    (:func:`evidence.map_information`: what a checkpoint that learned nothing gives)."""
+    if untrained:
+        trained = Criterion("trained", FAILED, "UNTRAINED export (seeded random weights): its maps are meaningless,"
+                            " never fit to fly; export a trained checkpoint")
+    elif no_information:
+        trained = Criterion("trained", FAILED, f"its maps carry no information on the check's frames: {no_information}"
+                            " (weights that learned nothing, whatever the metadata says); export a trained checkpoint")
+    else:
+        trained = Criterion("trained", PASSED, "not marked UNTRAINED in its metadata, and its maps vary on the check's"
+                            " frames (whether they are right is not judged: score it with omniunet-eval)")
+    out = [trained]
     held = effective_precision(precision, primary, trt_fp16)
     need = MIN_AGREEMENT[held]
     mean = summary["agreement"]["mean"]
@@ -159,10 +174,14 @@ def judge(summary: dict, *, precision: str, primary: str, fallback: dict | None,
         why = f" (first: {frames['first_reason']})" if frames.get("first_reason") else ""
         out.append(Criterion("frames", FAILED, f"none of the {frames['skipped']} frames in {frames['folder']} could be"
                              f" used{why}", 0.0, 1.0))
+    elif frames.get("no_evidence"):
+        out.append(Criterion("frames", FAILED, f"{frames['folder']}: {frames['no_evidence']}",
+                             float(frames["used"]), 1.0))
     else:
         skipped = f"; {frames['skipped']} skipped (listed in the report)" if frames["skipped"] else ""
-        out.append(Criterion("frames", PASSED, f"{frames['used']} frames of {frames['folder']} compared{skipped}",
-                             float(frames["used"]), 1.0))
+        summary = f" ({frames['evidence_summary']})" if frames.get("evidence_summary") else ""
+        out.append(Criterion("frames", PASSED, f"{frames['used']} frames of {frames['folder']} compared{skipped}"
+                             f"{summary}", float(frames["used"]), 1.0))
     return out
 
 

@@ -354,3 +354,53 @@ def test_on_a_fake_jetson_host_the_papers_figure_is_named(small_onnx, tmp_path):
     paper = r.timing["paper"]
     assert paper["paper_ms"] == 673.0 and not paper["comparable"] and "speedup_p50" not in paper
     assert "paper on NVIDIA Jetson Orin Nano 8 GB: 673.0 ms" in r.format()
+
+
+def test_frames_that_carry_no_evidence_are_not_fit(small_onnx, tmp_path, capsys):
+    """--frames of one scene copied eight times, or with thermal NaN throughout: the check's
+    agreement on them says nothing, so the frames criterion fails with the per-sensor counts."""
+    from ..replay.test_folder import baseprod_frame
+
+    same = tmp_path / "same"
+    for k in range(8):
+        baseprod_frame(same, str(k), seed=11, fmt="%.2f")
+    rc, out, err = check(capsys, small_onnx, "--device", "cpu", "--reference", small_onnx, "--iterations", "1",
+                         "--frames", same, "--json", tmp_path / "same.json")
+    assert rc == 1, out + err
+    crit = {c["name"]: c for c in json.loads((tmp_path / "same.json").read_text())["criteria"]}
+    assert crit["frames"]["status"] == "failed"
+    assert crit["frames"]["message"] == (f"{same}: the frames carry no evidence: 1 distinct frame (at least 2 needed)"
+                                         " (8 frames, 1 distinct; rgb varied in 8, depth in 8, thermal in 8)")
+    nan = tmp_path / "nan"
+    for k in range(4):
+        baseprod_frame(nan, str(k), seed=20 + k, fmt="%.2f")
+        np.savetxt(nan / "thermals" / f"{k}t.csv", np.full(SMALL_SIZE, np.nan), delimiter=",", fmt="%.2f")
+    rc, out, err = check(capsys, small_onnx, "--device", "cpu", "--reference", small_onnx, "--iterations", "1",
+                         "--frames", nan, "--json", tmp_path / "nan.json")
+    assert rc == 1, out + err
+    crit = {c["name"]: c for c in json.loads((tmp_path / "nan.json").read_text())["criteria"]}
+    assert crit["frames"]["message"].startswith(f"{nan}: the frames carry no evidence: thermal never varied")
+    assert "thermal in 0 (invalid: NaN or no depth in 4)" in crit["frames"]["message"]
+
+
+def test_a_checkpoint_that_learned_nothing_is_not_fit(torch, small_config, tmp_path, capsys):
+    """The architecture as initialised (trained 0 steps), exported as a checkpoint, so not
+    marked UNTRAINED: its softmax is near uniform on every frame, and the trained criterion
+    fails on what the maps carry, whatever the metadata says."""
+    from omniunet_export.exporter import export_onnx
+    from omniunet_export.model import OmniUnet
+
+    torch.manual_seed(0)
+    ckpt = tmp_path / "zero_steps.pt"
+    torch.save(OmniUnet(small_config).state_dict(), ckpt)
+    model = export_onnx(ckpt, tmp_path / "zero_steps.onnx", height=SMALL_SIZE[0], width=SMALL_SIZE[1])
+    rc, out, err = check(capsys, model, "--device", "cpu", "--reference", model, "--iterations", "1",
+                         "--json", tmp_path / "z.json")
+    assert rc == 1, out + err
+    d = json.loads((tmp_path / "z.json").read_text())
+    assert not d["model"]["untrained"]
+    crit = {c["name"]: c for c in d["criteria"]}
+    assert crit["trained"]["status"] == "failed"
+    assert crit["trained"]["message"].startswith("its maps carry no information on the check's frames: the softmax is"
+                                                 " near uniform (mean confidence 0.1")
+    assert d["summary"]["maps"]["confidence_mean"] < 1.5 / 8

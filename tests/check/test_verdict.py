@@ -143,12 +143,15 @@ def test_version_1_reports_still_read():
 
 
 def test_trained_says_what_it_checked_and_what_not():
-    """The 'trained' criterion reads the UNTRAINED flag of the metadata only: a pass says so,
-    and says the weights themselves were not judged (a random-weight file without the flag
-    passes it)."""
+    """The 'trained' criterion reads the UNTRAINED flag and whether the maps carry any
+    information: a pass says both, and that whether the maps are right is not judged."""
     passed = crits()["trained"]
     assert passed.status == PASSED
-    assert passed.message == "not marked UNTRAINED in its metadata (the weights themselves are not judged)"
+    assert passed.message == ("not marked UNTRAINED in its metadata, and its maps vary on the check's frames (whether"
+                              " they are right is not judged: score it with omniunet-eval)")
     assert "trained weights" not in report(list(crits().values())).format()
     assert "its metadata" in report(list(crits().values())).format()
+    flat = crits(no_information="the softmax is near uniform (mean confidence 0.150, uniform over 8 classes is 0.125)")
+    assert flat["trained"].status == FAILED and flat["trained"].message.startswith(
+        "its maps carry no information on the check's frames: the softmax is near uniform (mean confidence 0.150")
     assert crits(untrained=True)["trained"].status == FAILED

@@ -72,7 +72,64 @@ def test_a_wrong_size_thermal_csv_is_named_with_both_sizes(no_work, tmp_path):
 def test_frames_that_can_be_used_pass_the_check(tmp_path):
     from omniunet_export.precision import check_int8_frames
 
-    assert check_int8_frames(frames(tmp_path / "set", 3), H, W) == 3
+    n, evidence = check_int8_frames(frames(tmp_path / "set", 3), H, W)
+    assert n == 3 and evidence.distinct == 3 and evidence.varied == {"rgb": 3, "depth": 3, "thermal": 3}
+    assert evidence.refusal() is None
+
+
+@pytest.fixture
+def no_export(monkeypatch):
+    """The export's graph work, failing the test if reached (the model itself may be built:
+    its sensors decide which of the frames' sensors must vary)."""
+    from omniunet_export import exporter
+
+    def reached(*a, **k):
+        raise AssertionError("the export started its graph work before refusing")
+
+    for name in ("_export_proto", "_lower"):
+        monkeypatch.setattr(exporter, name, reached)
+    return exporter
+
+
+def test_identical_frames_are_no_evidence(no_export, tmp_path):
+    """Twelve copies of one frame: the gate would certify agreement on one scene."""
+    root = tmp_path / "same"
+    for k in range(12):
+        from ..replay.test_folder import baseprod_frame
+
+        baseprod_frame(root, str(k), seed=7, fmt="%.2f")
+    msg = refused(no_export, tmp_path, int8_frames=root)
+    assert msg.startswith(f"int8 frames: {root}: the frames carry no evidence: 1 distinct frame (at least 2 needed)")
+    assert "(12 frames, 1 distinct; rgb varied in 12, depth in 12, thermal in 12)" in msg
+
+
+def test_blank_frames_are_no_evidence(no_export, tmp_path):
+    """Black RGB, zero depth, constant thermal in every frame: every sensor named."""
+    import cv2
+
+    root = tmp_path / "blank"
+    for sub in ("imgs", "depths", "thermals"):
+        (root / sub).mkdir(parents=True)
+    for k in range(6):
+        cv2.imwrite(str(root / "imgs" / f"{k}.png"), np.zeros((H, W, 3), np.uint8))
+        np.savetxt(root / "depths" / f"{k}d.csv", np.zeros((H, W)), delimiter=",", fmt="%.1f")
+        np.savetxt(root / "thermals" / f"{k}t.csv", np.full((H, W), 20.0), delimiter=",", fmt="%.1f")
+    msg = refused(no_export, tmp_path, int8_frames=root)
+    assert "1 distinct frame (at least 2 needed); rgb and depth and thermal never varied" in msg, msg
+    assert "rgb varied in 0 (constant in 6), depth in 0 (invalid: NaN or no depth in 6), thermal in 0 (constant in 6)" \
+        in msg, msg
+
+
+def test_thermal_nan_in_every_frame_is_no_evidence(no_export, tmp_path):
+    """Frames that differ, but whose thermal is NaN throughout: the gate would never exercise
+    thermal, so its agreement says nothing of it."""
+    root = frames(tmp_path / "nan", 6)
+    for k in range(6):
+        np.savetxt(root / "thermals" / f"{k}t.csv", np.full((H, W), np.nan), delimiter=",", fmt="%.2f")
+    msg = refused(no_export, tmp_path, int8_frames=root)
+    assert msg.startswith(f"int8 frames: {root}: the frames carry no evidence: thermal never varied"), msg
+    assert "6 frames, 6 distinct; rgb varied in 6, depth in 6, thermal in 0 (invalid: NaN or no depth in 6)" in msg
+    assert "or no --int8-frames for the built-in scenes" in msg
 
 
 @pytest.mark.parametrize("value", [99, 99.0, 0, 0.0, -0.5, 1.0001, float("nan"), float("inf")])

@@ -237,7 +237,7 @@ def test_export_onnx_calibration_keyword_is_a_deprecated_alias(tmp_path, small_s
     monkeypatch.setattr(exporter, "_lower", lambda path, info, precision, h, w, frames, *a: lowered.append(frames))
     from omniunet_export import precision
 
-    monkeypatch.setattr(precision, "check_int8_frames", lambda directory, h, w: 2)  # an empty folder, passed on
+    monkeypatch.setattr(precision, "check_int8_frames", lambda directory, h, w: (2, None))  # an empty folder, passed on
     with pytest.warns(DeprecationWarning, match="int8_frames"):
         export_onnx(small_state_dict, tmp_path / "m.onnx", height=64, width=64, precision="int8", verify=False,
                     calibration=frames)
