@@ -52,6 +52,7 @@ nav:
   - The camera rig: camera-rig.md
   - Running on the rover: rover.md
   - Replay a traverse: replay.md
+  - "Relabel a campaign: omniunet-fleet": fleet.md
   - "Before flying: omniunet-check": check.md
   - Export: export.md
   - INT8 on the CPU: int8.md
