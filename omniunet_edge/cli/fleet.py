@@ -64,6 +64,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--modalities", type=modalities_arg, default=("rgb", "depth", "thermal"), metavar="LIST",
                    help="sensors to use, as omniunet-segment (default rgb,depth,thermal)")
     r.add_argument("--figures", action="store_true", help="frame folders: also <id>_figure.png, as omniunet-segment")
+    r.add_argument("--video", action="store_true",
+                   help="each input's side-by-side figures as OUT/<name>.mp4, as omniunet-segment --video")
+    r.add_argument("--fps", type=positive_float, default=10.0, help="--video frame rate (default %(default)s)")
     r.add_argument("--salvage", action="store_true",
                    help="bags damaged at the storage level: keep the sets before the damage (status incomplete)")
     r.add_argument("--max-damaged", type=positive_int, metavar="N",
@@ -140,7 +143,7 @@ def relabel_main(args: argparse.Namespace) -> int:
     for n in notes:
         print(f"{PROG}: note: {n}", file=sys.stderr)
     options = {"modalities": list(args.modalities), "figures": args.figures, "salvage": args.salvage,
-               "max_damaged": args.max_damaged}
+               "max_damaged": args.max_damaged, **({"video": True, "fps": args.fps} if args.video else {})}
     cluster, pool = _start(args)
     try:
         s = relabel(inputs, args.output, args.model, pool, options=options, notes=notes,

@@ -104,7 +104,8 @@ class Campaign:
             return None
         same = (isinstance(rec, dict) and rec.get("input") == item.source and rec.get("kind") == item.kind
                 and rec.get("model_sha256") == self.model_sha256 and rec.get("options") == self.options)
-        return rec if same and (self.out / item.name).is_dir() else None
+        video = not self.options.get("video") or (self.out / f"{item.name}.mp4").is_file()
+        return rec if same and video and (self.out / item.name).is_dir() else None
 
     def commit(self, result: dict) -> dict:
         """Move a finished input's output into place, then write its record; a refused
@@ -113,10 +114,15 @@ class Campaign:
         target = self.out / name
         self.record_path(name).unlink(missing_ok=True)
         partial = result.pop("partial", None)
+        video = result.pop("video_partial", None)
+        _remove(self.out / f"{name}.mp4", self.fleet)
         if partial is None:
             _remove(target, self.fleet)
             return result
         _remove(target, self.fleet)
+        if video is not None:  # before the output folder: the record, written last, marks both complete
+            os.rename(video, self.out / f"{name}.mp4")
+            result = {**result, "video": str(self.out / f"{name}.mp4")}
         os.rename(partial, target)
         shutil.rmtree(Path(partial).parent, ignore_errors=True)
         result = {**result, "committed": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds")}
@@ -125,13 +131,17 @@ class Campaign:
 
 
 def _remove(target: Path, fleet: Path) -> None:
-    """Remove an output folder: renamed aside first (one step), then deleted."""
+    """Remove an output folder or file (an input's video): renamed aside first (one step),
+    then deleted."""
     if not os.path.lexists(target):
         return
     aside = fleet / f"{PARTIAL_DIR}" / f"old-{uuid.uuid4().hex}"
     aside.parent.mkdir(parents=True, exist_ok=True)
     os.rename(target, aside)
-    shutil.rmtree(aside, ignore_errors=True)
+    if aside.is_dir() and not aside.is_symlink():
+        shutil.rmtree(aside, ignore_errors=True)
+    else:
+        aside.unlink(missing_ok=True)
 
 
 def relabel(inputs: Sequence[Input], out: str | Path, model: str | Path, pool: Pool, *, options: dict,

@@ -99,6 +99,7 @@ class Worker:
         """Relabel one input into ``OUT/.fleet/partial/<token>/<name>``; its record."""
         from ..replay.bag import replay_bag
         from ..replay.folder import replay_folder
+        from ..replay.video import VideoSink, figure_writer
 
         name, kind, path, opts = job["name"], job["kind"], Path(job["path"]), job["options"]
         self._tell(sink, {"event": "start", "name": name})
@@ -109,8 +110,13 @@ class Worker:
         n_classes = len(self.seg.info.classes)
         pixels = np.zeros(n_classes, np.int64)
 
+        video = VideoSink(work / f"{name}.mp4", opts.get("fps", 10.0)) if opts.get("video") else None
+        write_figure = figure_writer(self.seg, video) if video is not None else None
+
         def on_frame(result, frames, registered) -> None:
             pixels[:] += np.bincount(result.labels.reshape(-1), minlength=n_classes)[:n_classes]
+            if write_figure is not None:
+                write_figure(result, frames, registered)
 
         record = {"name": name, "kind": kind, "input": os.path.realpath(path), "given": str(path),
                   "model_sha256": self.model_sha256, "options": opts, "pid": os.getpid(),
@@ -139,12 +145,18 @@ class Worker:
                 status = "incomplete" if not s.complete else ("ok" if s.segmented else "empty")
                 extra = {"summary": d}
         except OmniUnetError as exc:
+            if video is not None:
+                video.discard()
             shutil.rmtree(work, ignore_errors=True)
             why = str(exc)
             damaged = kind == "bag" and any(p in why for p in DAMAGE_PHRASES)
             return {**record, "status": "damaged" if damaged else "failed", "error": one_line(why, 2000),
                     "warnings": warnings[:MAX_WARNINGS], "wall_s": round(time.perf_counter() - started, 3)}
         wall = time.perf_counter() - started
+        if video is not None:
+            video.close()
+            if video.frames:
+                record["video_partial"] = str(video.path)
         classes = [c.name for c in self.seg.info.classes]
         total = int(pixels.sum())
         return {**record, "status": status, "counts": counts, **extra,

@@ -296,3 +296,37 @@ def test_eval_pooled_metrics_are_one_set_of_all_images(cluster, small_onnx, tmp_
         assert flat(got["sets"][name]["readings"]) == pytest.approx(flat(single[name]["readings"]))
     assert flat(got["pooled"]["readings"]) == pytest.approx(flat(single["ab"]["readings"]))
     assert got["pooled"]["confusion"] == single["ab"]["confusion"] and got["pooled"]["images"] == 4
+
+
+def _video_frames(path) -> int:
+    cap = cv2.VideoCapture(str(path))
+    n = 0
+    while cap.read()[0]:
+        n += 1
+    cap.release()
+    return n
+
+
+def test_video_per_input_as_the_single_process_replay_writes_it(pool, campaign_in, small_onnx, tmp_path):
+    """--video: each input's side-by-side figures as OUT/<name>.mp4, the frames omniunet-segment
+    --video writes for it; renamed into place with the output, reused by a re-run."""
+    from omniunet_edge.fleet.campaign import relabel
+    from omniunet_edge.fleet.inputs import expand
+
+    out = tmp_path / "out"
+    inputs, _ = expand([campaign_in / "bag0", campaign_in / "frames"])
+    options = {**OPTIONS, "video": True, "fps": 5.0}
+    s = relabel(inputs, out, small_onnx, pool, options=options)
+    assert s["exit_status"] == 0
+    for name in ("bag0", "frames"):
+        ref = tmp_path / f"ref_{name}.mp4"
+        source = ["--bag" if name == "bag0" else "--frames", str(campaign_in / name)]
+        assert segment_cli.main(["--model", str(small_onnx), "--device", "cpu", "--no-progress", *source,
+                                 "-o", str(tmp_path / f"ref_{name}"), "--video", str(ref), "--fps", "5"]) == 0
+        assert _video_frames(out / f"{name}.mp4") == _video_frames(ref) == 3
+    assert not list((out / ".fleet").rglob("*.mp4"))
+    again = relabel(inputs, out, small_onnx, pool, options=options)
+    assert again["totals"]["reused"] == 2
+    (out / "frames.mp4").unlink()  # a lost video: that input is redone
+    again = relabel(inputs, out, small_onnx, pool, options=options)
+    assert again["totals"]["reused"] == 1 and _video_frames(out / "frames.mp4") == 3
