@@ -103,6 +103,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--int8-budget-s", type=_seconds, metavar="S",
                    help="seconds the INT8 lowering (calibration and search) may take before the search stops with"
                         " the best graph so far, which the gate takes or refuses (default: %s; inf: none)" % _default_budget())
+    p.add_argument("--keep-fp32", type=Path, metavar="FP32.onnx",
+                   help="with --precision int8/fp16: also keep the verified FP32 graph here (omniunet-check's"
+                        " --reference), so the checkpoint is not exported twice")
     p.add_argument("--check-tensorrt", action="store_true",
                    help="report the graph's TensorRT 10 readiness (given an .onnx: check it only, no export)")
     p.add_argument(
@@ -154,6 +157,7 @@ def main(argv: list[str] | None = None) -> int:
             int8_search=args.int8_search,
             int8_max_reverted=args.int8_max_reverted,
             int8_budget_s=args.int8_budget_s,
+            keep_fp32=args.keep_fp32,
         )
     except OmniUnetError as exc:
         print(f"omniunet-export: {exc}", file=sys.stderr)

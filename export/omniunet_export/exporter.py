@@ -18,6 +18,7 @@ from __future__ import annotations
 import itertools
 import logging
 import os
+import shutil
 import time
 import warnings
 from collections.abc import Mapping, Sequence
@@ -31,6 +32,7 @@ import torch
 from omniunet_edge import contract
 from omniunet_edge.contract import ModelInfo, TerrainClass
 from omniunet_edge.errors import ExportError
+from omniunet_edge.files import within
 from omniunet_edge.sample import rig_for
 
 from . import __version__
@@ -223,6 +225,7 @@ def export_onnx(
     int8_search: bool = True,
     int8_max_reverted: int | None = None,
     int8_budget_s: float | None = None,
+    keep_fp32: str | Path | None = None,
 ) -> Path:
     """Export an OmniUnet checkpoint to one self-contained, verified ONNX file.
 
@@ -264,6 +267,10 @@ def export_onnx(
         int8_budget_s: seconds the INT8 lowering may take (calibration and search) before the
             search stops with the best graph so far, which the gate then takes or refuses
             (default :data:`int8.DEFAULT_BUDGET_S`; ``inf``: no budget).
+        keep_fp32: with a reduced ``precision``, also write the verified FP32 graph here (the
+            reference ``omniunet-check --reference`` needs), as soon as it is verified: kept
+            even where the lowered graph is then refused. Checked like ``out_path``, and must
+            be another file.
 
     Raises:
         CheckpointError: the checkpoint cannot be loaded.
@@ -283,6 +290,12 @@ def export_onnx(
     if precision not in contract.PRECISIONS:
         raise ExportError(f"precision must be one of {contract.PRECISIONS}, got {precision!r}")
     check_out_path(out_path, checkpoint if isinstance(checkpoint, (str, Path)) else None, int8_frames)
+    if keep_fp32 is not None:
+        if precision == "fp32":
+            raise ExportError("keep_fp32 is for a reduced precision (the FP32 export is the output itself)")
+        check_out_path(keep_fp32, checkpoint if isinstance(checkpoint, (str, Path)) else None, int8_frames)
+        if within(keep_fp32, out_path):
+            raise ExportError(f"the FP32 copy {keep_fp32} is the output itself: name another file")
     if precision != "fp32":  # refused now, not after minutes of export
         from .precision import check_lowering
 
@@ -340,6 +353,8 @@ def export_onnx(
                 log.info("verify: %s", line)
             if not report.passed:
                 raise ExportError("ONNX Runtime disagrees with PyTorch:\n  " + "\n  ".join(report.lines()))
+        if keep_fp32 is not None:
+            _keep_copy(tmp, Path(keep_fp32))
         if precision != "fp32":
             log.info("lowering to %s and checking label agreement with FP32", precision)
             _lower(tmp, info, precision, height, width, int8_frames, int8_symmetric, min_agreement,
@@ -348,6 +363,18 @@ def export_onnx(
     finally:
         tmp.unlink(missing_ok=True)
     return out
+
+
+def _keep_copy(src: Path, dst: Path) -> None:
+    """``src`` copied to ``dst`` atomically (a temporary name beside it, then renamed)."""
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    part = dst.with_name(f".{dst.name}.{os.getpid()}.partial")
+    try:
+        shutil.copyfile(src, part)
+        os.replace(part, dst)
+    finally:
+        part.unlink(missing_ok=True)
+    log.info("kept the verified FP32 graph as %s (the reference omniunet-check --reference needs)", dst)
 
 
 def _lower(path: Path, info: ModelInfo, precision: str, height: int, width: int,

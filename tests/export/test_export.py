@@ -311,3 +311,26 @@ def test_outputs_that_cannot_be_written_or_overwrite_an_input_are_refused_first(
             check_out_path(out, ckpt, frames)
     assert ckpt.read_bytes() == b"never read" and (tmp_path / "fifo.onnx").is_fifo()
     assert check_out_path(tmp_path / "new" / "deeper" / "m.onnx", ckpt, frames).name == "m.onnx"
+
+
+def test_keep_fp32_writes_the_verified_reference_beside_the_lowered_file(tmp_path, small_state_dict):
+    """--keep-fp32: the reduced-precision export also keeps its verified FP32 graph (what
+    omniunet-check --reference needs) instead of a second export of the same checkpoint."""
+    from omniunet_edge.engines import read_metadata
+
+    h, w = SMALL_SIZE
+    out, ref = tmp_path / "m_fp16.onnx", tmp_path / "ref" / "m.onnx"
+    export_onnx(small_state_dict, out, height=h, width=w, precision="fp16", keep_fp32=ref)
+    assert ModelInfo.from_metadata(read_metadata(out)).precision == "fp16"
+    kept = ModelInfo.from_metadata(read_metadata(ref))
+    assert kept.precision == "fp32" and (kept.height, kept.width) == (h, w)
+    assert not [p for p in tmp_path.rglob("*.partial")]
+    plain = export_onnx(small_state_dict, tmp_path / "plain.onnx", height=h, width=w)
+    frame = {contract.INPUT_IMAGE: np.random.default_rng(0).normal(size=(1, 5, h, w)).astype(np.float32),
+             contract.INPUT_MODALITIES: np.ones(3, np.float32)}
+    a, b = (ort.InferenceSession(str(p), providers=["CPUExecutionProvider"]).run(None, frame) for p in (ref, plain))
+    assert all(np.array_equal(x, y) for x, y in zip(a, b))
+    with pytest.raises(ExportError, match="keep_fp32 is for a reduced precision"):
+        export_onnx(small_state_dict, tmp_path / "x.onnx", height=h, width=w, keep_fp32=tmp_path / "y.onnx")
+    with pytest.raises(ExportError, match="is the output itself"):
+        export_onnx(small_state_dict, out, height=h, width=w, precision="fp16", keep_fp32=out)
