@@ -136,6 +136,13 @@ class FrameEvidence:
 _REASONS = {"missing": "missing", "invalid": "invalid: NaN or no depth", "constant": "constant"}
 
 
+def thinned(rgb: NDArray | None, depth: NDArray | None, thermal: NDArray | None) -> dict[str, NDArray | None]:
+    """One frame as :func:`frame_evidence` takes it, on every other pixel (a quarter of the
+    memory of a folder of frames held for the measurement)."""
+    return {k: None if a is None else np.ascontiguousarray(np.asarray(a)[::2, ::2])
+            for k, a in (("rgb", rgb), ("depth", depth), ("thermal", thermal))}
+
+
 def frame_evidence(frames: Sequence[Mapping[str, NDArray | None]], sensors: Sequence[str] = SENSORS
                    ) -> FrameEvidence:
     """Measure ``frames`` (each ``{"rgb": ..., "depth": ..., "thermal": ...}``, a sensor None

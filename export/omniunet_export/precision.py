@@ -26,7 +26,7 @@ import onnx
 
 from omniunet_edge import contract
 from omniunet_edge.errors import ExportError
-from omniunet_edge.evidence import FrameEvidence, frame_evidence
+from omniunet_edge.evidence import FrameEvidence, frame_evidence, thinned
 
 from .int8 import Int8Options, Int8Report, PerFrame, search_int8
 from .int8_graph import INT8_OPS, head_and_logits_nodes
@@ -147,9 +147,7 @@ def check_int8_frames(directory: Path, height: int, width: int) -> tuple[int, Fr
     try:
         ids = ds.ids()
         for i in ids:
-            rgb, depth, thermal = _checked_files(ds, i, (height, width))
-            seen.append({k: None if a is None else np.ascontiguousarray(np.asarray(a)[::2, ::2])
-                         for k, a in (("rgb", rgb), ("depth", depth), ("thermal", thermal))})
+            seen.append(thinned(*_checked_files(ds, i, (height, width))))
     except InputError as exc:
         raise ExportError(f"int8 frames: {exc}") from None
     if len(ids) < MIN_INT8_FRAMES:

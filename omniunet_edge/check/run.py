@@ -45,7 +45,7 @@ from .. import contract
 from ..calibration import Calibration
 from ..contract import ModelInfo, sha256_file
 from ..errors import InputError, ModelError, OmniUnetError, one_line
-from ..evidence import FrameEvidence, frame_evidence, map_information
+from ..evidence import FrameEvidence, frame_evidence, map_information, thinned
 from ..memory import peak_rss_mb
 from ..providers import CPU, TensorRTConfig, physical_cores
 from . import assignment as assign
@@ -167,8 +167,7 @@ def folder_inputs(seg, root: Path, limit: int | None = None
             skipped.append({"id": i, "reason": one_line(str(exc), 300)})
             continue
         inputs.append(("frames", i, norm.image, norm.modalities))
-        seen.append({k: None if a is None else np.ascontiguousarray(np.asarray(a)[::2, ::2])
-                     for k, a in (("rgb", rgb), ("depth", depth), ("thermal", thermal))})
+        seen.append(thinned(rgb, depth, thermal))
     return inputs, skipped, folder.registered, frame_evidence(seen)
 
 
