@@ -38,7 +38,7 @@ class Terminated(KeyboardInterrupt):
     or ``.partial`` export is removed, as for any other failure."""
 
 
-def entry(prog: str) -> Callable[[Callable[..., int]], Callable[..., int]]:
+def entry(prog: str, kept: str = "") -> Callable[[Callable[..., int]], Callable[..., int]]:
     """Wrap a CLI's ``main(argv) -> int``: SIGINT raises KeyboardInterrupt and SIGTERM
     :class:`Terminated` while it runs, and an interruption ends in one line on stderr, exit
     130 (Ctrl-C) or 143 (SIGTERM), after the cleanup, instead of a traceback.
@@ -53,7 +53,8 @@ def entry(prog: str) -> Callable[[Callable[..., int]], Callable[..., int]]:
     process exits, its status decided; called with ``argv`` (in-process, tests), the
     previous handlers are restored after. A SIGINT ignored
     when the run starts (``nohup``, a background job) stays ignored. ``omniunet-serve`` has
-    its own drain and does not use this."""
+    its own drain and does not use this. ``kept``: what an interrupted run of this CLI keeps,
+    said in its line (``omniunet-segment``: a folder replay's maps)."""
 
     def wrap(main: Callable[..., int]) -> Callable[..., int]:
         @functools.wraps(main)
@@ -80,7 +81,7 @@ def entry(prog: str) -> Callable[[Callable[..., int]], Callable[..., int]]:
                 stopping[0] = True
                 term = isinstance(exc, Terminated)
                 print(f"{prog}: {'terminated (SIGTERM)' if term else 'interrupted'}; unfinished outputs removed"
-                      " (a folder replay keeps its maps, its summary.json marked incomplete)", file=sys.stderr)
+                      + (f" ({kept})" if kept else ""), file=sys.stderr)
                 return 128 + (signal.SIGTERM if term else signal.SIGINT)
             finally:
                 stopping[0] = True

@@ -146,7 +146,7 @@ def check_not_inputs(args: argparse.Namespace) -> None:
                     "--model": args.model, "--calibration": args.calibration})
 
 
-@entry("omniunet-segment")
+@entry("omniunet-segment", kept="a folder replay keeps its maps, its summary.json marked incomplete")
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)

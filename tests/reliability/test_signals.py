@@ -32,7 +32,13 @@ def test_entry_turns_interruptions_into_one_line_and_restores_the_handler(capsys
 
     assert main(["term"]) == 143
     assert capsys.readouterr().err.startswith("omniunet-demo: terminated (SIGTERM); unfinished outputs removed")
-    assert main(["int"]) == 130 and "interrupted" in capsys.readouterr().err
+    assert main(["int"]) == 130 and capsys.readouterr().err == "omniunet-demo: interrupted; unfinished outputs removed\n"
+
+    @entry("omniunet-demo", kept="its maps")
+    def keeps(argv=None) -> int:
+        raise KeyboardInterrupt
+
+    assert keeps([]) == 130 and capsys.readouterr().err.endswith("unfinished outputs removed (its maps)\n")
     assert main([]) == 7 and seen["handler"] is not before
     assert signal.getsignal(signal.SIGTERM) is before
     assert issubclass(Terminated, KeyboardInterrupt)
