@@ -29,6 +29,7 @@ import json
 import math
 import socket
 import struct
+import threading
 import zipfile
 
 import numpy as np
@@ -183,15 +184,26 @@ def _central_directory(view: memoryview) -> tuple[int, int]:
     return entries, cd_size
 
 
+#: numpy parses an .npy header with ``ast.literal_eval``, and CPython 3.11's AST constructor
+#: keeps one recursion counter for the interpreter: two threads parsing at once (clients
+#: sending from several threads, the service's connections) can raise a spurious
+#: ``SystemError: AST constructor recursion depth mismatch`` (CPython gh-106905; seen once in
+#: this suite under load, a well-formed reply refused). One header at a time.
+_HEADER_LOCK = threading.Lock()
+
+
 def _npy_header(f, name: str) -> tuple[tuple[int, ...], bool, np.dtype]:
     fmt = np.lib.format
     try:
         version = fmt.read_magic(f)
-        if version == (1, 0):
-            shape, fortran, dtype = fmt.read_array_header_1_0(f)
-        elif version == (2, 0):
-            shape, fortran, dtype = fmt.read_array_header_2_0(f)
-        else:
+        with _HEADER_LOCK:
+            if version == (1, 0):
+                shape, fortran, dtype = fmt.read_array_header_1_0(f)
+            elif version == (2, 0):
+                shape, fortran, dtype = fmt.read_array_header_2_0(f)
+            else:
+                shape = None
+        if shape is None:
             raise _refuse(f"member {name!r} is .npy format {version[0]}.{version[1]}; 1.0 and 2.0 are read")
     except InputError:
         raise
