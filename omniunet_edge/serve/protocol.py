@@ -188,7 +188,8 @@ def _central_directory(view: memoryview) -> tuple[int, int]:
 #: keeps one recursion counter for the interpreter: two threads parsing at once (clients
 #: sending from several threads, the service's connections) can raise a spurious
 #: ``SystemError: AST constructor recursion depth mismatch`` (CPython gh-106905; seen once in
-#: this suite under load, a well-formed reply refused). One header at a time.
+#: this suite under load, a well-formed reply refused). One header at a time, and the data read
+#: after it here, not by ``read_array`` (which would parse the header again, unlocked).
 _HEADER_LOCK = threading.Lock()
 
 
@@ -292,7 +293,17 @@ def decode_npz(buffer, *, max_decoded: int = MAX_DECODED, max_members: int = MAX
             for key, info in wanted.items():
                 try:
                     with zf.open(info) as member:
-                        out[key] = np.lib.format.read_array(member, allow_pickle=False)
+                        # The data after the header, as numpy's read_array reads it, but through
+                        # the one locked header parser (read_array parses it again, unlocked).
+                        shape, fortran, dtype = _npy_header(member, key)
+                        size = math.prod(shape) * dtype.itemsize
+                        data = member.read(size)
+                        if len(data) != size:
+                            raise ValueError(f"EOF: reading array data, expected {size} bytes got {len(data)}")
+                        array = np.frombuffer(data, dtype=dtype)
+                        out[key] = array.reshape(shape[::-1]).T if fortran else array.reshape(shape)
+                except InputError:
+                    raise
                 except Exception as exc:  # noqa: BLE001 - truncated data, bad CRC, zlib errors
                     raise _refuse(f"member {key!r}: {type(exc).__name__}: {exc}") from None
             return out
