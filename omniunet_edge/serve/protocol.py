@@ -271,6 +271,7 @@ def decode_npz(buffer, *, max_decoded: int = MAX_DECODED, max_members: int = MAX
             for key, info in wanted.items():
                 with zf.open(info) as member:
                     shape, fortran, dtype = _npy_header(member, key)
+                    data_at = member.tell()
                 if dtype.hasobject or dtype.kind not in PLAIN_KINDS or dtype.fields is not None:
                     raise _refuse(f"member {key!r} has dtype {dtype}; only bool, integer and float arrays are read")
                 if len(shape) > _MAX_NDIM:
@@ -280,7 +281,7 @@ def decode_npz(buffer, *, max_decoded: int = MAX_DECODED, max_members: int = MAX
                     raise InputError(f"member {key!r} declares {dtype} {tuple(shape)} = {declared} bytes,"
                                      f" over the {max_decoded}-byte limit")
                 declared_total += declared
-                headers[key] = (shape, fortran, dtype)
+                headers[key] = (shape, fortran, dtype, data_at)
             if declared_total > max_decoded:
                 raise InputError(f"request declares {declared_total} bytes of arrays, over the {max_decoded}-byte limit")
             if before_read is not None:
@@ -293,9 +294,10 @@ def decode_npz(buffer, *, max_decoded: int = MAX_DECODED, max_members: int = MAX
             for key, info in wanted.items():
                 try:
                     with zf.open(info) as member:
-                        # The data after the header, as numpy's read_array reads it, but through
-                        # the one locked header parser (read_array parses it again, unlocked).
-                        shape, fortran, dtype = _npy_header(member, key)
+                        # The data after the header parsed above, as numpy's read_array reads it
+                        # (read_array would parse the header again, outside the lock).
+                        shape, fortran, dtype, data_at = headers[key]
+                        member.read(data_at)
                         size = math.prod(shape) * dtype.itemsize
                         data = member.read(size)
                         if len(data) != size:
