@@ -1,8 +1,9 @@
 """Names of the flags a :class:`~omniunet_edge.result.Segmentation` can carry.
 
 The one owner of every flag name. A flag is ``name -> count``: a pixel count for a
-per-pixel fault, 1 for a whole-frame condition. Templates take the sensor name ``m``
-("depth" or "thermal"; "rgb" where stated) through :func:`flag`.
+per-pixel fault, 1 for a whole-frame condition, the frames it has held for a stream
+condition (:mod:`health`). Templates take the sensor name ``m`` ("depth" or "thermal";
+"rgb" where stated) through :func:`flag`.
 """
 
 from __future__ import annotations
@@ -40,12 +41,26 @@ INVALID = "{m}_invalid"
 #: fault): there is nowhere to project it onto, so it is switched off (no ``thermal_absent``).
 THERMAL_UNREGISTRABLE = "thermal_unregistrable_without_depth"
 
+# -- the sensors over a stream (health.StreamHealth; rules and thresholds there) ------------
+#: A stream condition's value is the number of frames it has held, this frame included.
+#: The sensor's frames repeat (identical, or all but a few pixels): the camera is stuck ("rgb",
+#: "depth" or "thermal"); the value is the identical frames in a row.
+STUCK = "{m}_stuck"
+#: Depth arrived with (nearly) no valid pixel (zeros, NaN) in several frames in a row.
+DEPTH_LOST = "depth_lost"
+#: The thermal frame's median moved while RGB and depth show the same scene: its offset is
+#: drifting away from the scene; the value is the frames between the two compared, both included.
+THERMAL_DRIFT = "thermal_drift"
+
 # -- the model's own output (checks.output_fault) ------------------------------------------
 #: The network's output broke the contract (a label >= the class count, a confidence that is
 #: NaN/inf or outside [0, 1], or outputs of the wrong shape or dtype); the value is the number
 #: of bad pixels. The map is unusable: every pixel is label 0 (void/unknown) with confidence
 #: 0, ``Segmentation.usable`` is False and ``cost_map()`` is ``result.UNKNOWN_COST`` everywhere.
 MODEL_OUTPUT_INVALID = "model_output_invalid"
+#: The frame is unlike the set the model's confidence was fitted on: its ``ood_score`` is above
+#: the fit's threshold (:mod:`confidence`; value 1). The map is still returned.
+OUT_OF_DISTRIBUTION = "out_of_distribution"
 
 # -- timing -------------------------------------------------------------------------------
 #: The result took longer than its deadline (it is still returned).

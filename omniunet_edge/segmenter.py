@@ -8,6 +8,8 @@ stage      module                  what it does
 ========== ======================= ==================================================
 check      :mod:`checks`           shapes, dtypes, invalid sensors, whole-frame faults,
                                    masks and subclasses to plain arrays, unit heuristics
+stream     :mod:`health`           the checked frames over the last ten: a stuck
+                                   camera, thermal drift, depth gone (flags)
 register   :mod:`registration`     thermal onto the depth grid, then the rig's crop
 normalise  :mod:`normalise`        the network's (1, 5, H, W) input and modality weights
 infer      :mod:`backends`         ONNX Runtime or OpenVINO: resize and argmax are in
@@ -68,11 +70,16 @@ from .normalise import Normalised, normalise
 from .providers import CUDAConfig, OpenVINOConfig, TensorRTConfig
 from .registration import REALSENSE_DEPTH_SCALE, Registrar, Sampling, depth_to_metres
 from .result import Segmentation
+from .confidence import apply as apply_confidence, input_features
+from .contract import OUTPUT_CONFIDENCE, OUTPUT_LABELS, OUTPUT_LOGITS
 from .backends import Backend, open_backend
+from .health import StreamHealth
 from .timing import STAGES, RollingStats, StageTimer
 
 log = logging.getLogger(__name__)
 
+#: What each frame fetches from the graph: the logits feed the confidence fit (:mod:`confidence`).
+_OUTPUTS = (OUTPUT_LABELS, OUTPUT_CONFIDENCE, OUTPUT_LOGITS)
 #: Flag set on a result that missed its deadline (value: 1); the name is :mod:`flags`'.
 FLAG_LATE = LATE
 
@@ -112,6 +119,14 @@ class Segmenter:
         stats_window: frames kept for :meth:`stats`, an integer >= 1.
         deadline_ms: default per-frame deadline; a result that takes longer is still
             returned, marked ``late`` and counted in :meth:`stats`. None: no deadline.
+        stream: the frames :meth:`segment` and :meth:`segment_registered` are given are a
+            stream from one rig (True or False, default True): a stuck camera, a thermal
+            offset drifting, a depth stream gone to zeros are flagged (:mod:`~omniunet_edge.health`).
+            False for unrelated frames; :meth:`reset_stream` starts a new stream.
+
+        unknown_below: a pixel whose (calibrated) confidence is below this, a number in
+            [0, 1], is ``unknown`` (cost ``UNKNOWN_COST``); default the model's confidence fit's
+            (``omniunet-eval --fit-confidence``; :mod:`~omniunet_edge.confidence`), none without one.
 
     Every setting is checked here, before the model loads, so that a wrong one fails once
     with its name instead of on every frame.
@@ -143,6 +158,8 @@ class Segmenter:
         flush_denormals: bool = False,
         stats_window: int = 1000,
         deadline_ms: float | None = None,
+        stream: bool = True,
+        unknown_below: float | None = None,
     ) -> None:
         if not isinstance(model_path, (str, os.PathLike)):
             raise ModelError(f"model_path must be the path of an .onnx file, got {type(model_path).__name__}")
@@ -151,6 +168,11 @@ class Segmenter:
         depth_scale = check_positive_number("depth_scale", depth_scale)
         bgr = check_flag("bgr", bgr)
         stats_window = check_count("stats_window", stats_window)
+        if unknown_below is not None and (not isinstance(unknown_below, (int, float)) or isinstance(unknown_below, bool)
+                                          or not 0.0 <= unknown_below <= 1.0):
+            raise InputError(f"unknown_below must be a number in [0, 1] or None, got {unknown_below!r}")
+        self.unknown_below = unknown_below
+        self._health = StreamHealth() if check_flag("stream", stream) else None
         if isinstance(calibration, (str, os.PathLike)):
             calibration = Calibration.load(calibration)
         elif calibration is not None and not isinstance(calibration, Calibration):
@@ -312,6 +334,12 @@ class Segmenter:
         ``with_deadline``, ``late`` and ``rejected`` (calls refused with InputError)."""
         return self._stats.summary()
 
+    def reset_stream(self) -> None:
+        """Forget the frames seen so far: the next frame starts a new stream (another bag or
+        folder, a camera restarted, an unrelated frame). Nothing where ``stream`` is False."""
+        if self._health is not None:
+            self._health.reset()
+
     @property
     def frames(self) -> int:
         """Frames segmented since construction."""
@@ -323,21 +351,22 @@ class Segmenter:
         timer = StageTimer()
         with self._counting_rejects():
             deadline = self._deadline(deadline_ms)
-            grid = self._on_model_grid(rgb, depth, thermal, invalid, registered)
+            grid = self._on_model_grid(rgb, depth, thermal, invalid, registered, stream=True)
         timer.mark("register")
         norm = self._normalise(*grid)
+        inputs = input_features(*grid[:3])
         timer.mark("normalise")
-        return self._run_network(norm, timer, deadline)
+        return self._run_network(norm, timer, deadline, inputs)
 
-    def _on_model_grid(self, rgb, depth, thermal, invalid, registered: bool):
+    def _on_model_grid(self, rgb, depth, thermal, invalid, registered: bool, stream: bool = False):
         """Checked frames on the model grid: (rgb, depth metres, thermal, flags, sensors
         switched off). Raw frames are registered and cropped first; registered ones only
-        checked."""
+        checked. ``stream``: the checked frames are the stream's next (its flags added)."""
         if registered:
-            return self._check_frames(rgb, depth, thermal, invalid, self.size, self.size)
-        return self._register(rgb, depth, thermal, invalid)
+            return self._check_frames(rgb, depth, thermal, invalid, self.size, self.size, stream)
+        return self._register(rgb, depth, thermal, invalid, stream)
 
-    def _register(self, rgb, depth, thermal, invalid):
+    def _register(self, rgb, depth, thermal, invalid, stream: bool = False):
         """Check raw frames, register thermal, crop: (rgb, depth metres, thermal, flags,
         sensors switched off) on the model grid. Thermal without usable depth is switched off
         with ``thermal_unregistrable_without_depth`` (checks: one fault, one flag)."""
@@ -347,8 +376,8 @@ class Segmenter:
             )
         cal = self._registrar.calibration
         rgb, depth_m, thermal, flags, off = self._check_frames(
-            rgb, depth, thermal, invalid, (cal.depth.height, cal.depth.width), (cal.thermal.height, cal.thermal.width)
-        )
+            rgb, depth, thermal, invalid, (cal.depth.height, cal.depth.width), (cal.thermal.height, cal.thermal.width),
+            stream)
         registered = None
         if thermal is not None:
             if depth_m is None:
@@ -360,33 +389,36 @@ class Segmenter:
         depth_c = self._registrar.crop(depth_m) if depth_m is not None else None
         return rgb_c, depth_c, registered, flags, off
 
-    def _check_frames(self, rgb, depth, thermal, invalid, dsize, tsize):
+    def _check_frames(self, rgb, depth, thermal, invalid, dsize, tsize, stream: bool = False):
         """Check the frames against the expected sizes (RGB/depth ``dsize``, thermal
         ``tsize``); drop the ones flagged invalid and switch off those whose whole frame is
         unusable (:func:`~omniunet_edge.checks.switched_off`); plain native arrays with
         masked pixels NaN; depth to float64 metres: (rgb, depth metres, thermal, flags,
-        sensors switched off)."""
+        sensors switched off). ``stream``: the checked frames, before any is switched off,
+        go to the stream's health rules."""
         depth, thermal, flags = drop_invalid(depth, thermal, invalid)
         rgb = check_rgb(rgb, dsize)
-        depth_m = depth_mask = thermal_mask = None
+        depth_m = depth_mask = thermal_mask = seen_depth = seen_thermal = None
         off: set[str] = set()
         if depth is not None:
             depth, depth_mask = check_frame("depth", depth, dsize)
         if thermal is not None:
             thermal, thermal_mask = check_frame("thermal", thermal, tsize, floats_only=True)
-            thermal = with_missing(thermal, thermal_mask)
+            thermal = seen_thermal = with_missing(thermal, thermal_mask)
             faults = sensor_faults("thermal", thermal)
             flags.update(faults)
             if switched_off("thermal", faults, thermal.size):
                 thermal = None
                 off.add("thermal")
         if depth is not None:
-            depth_m = with_missing(depth_to_metres(depth, self.depth_scale), depth_mask)
+            depth_m = seen_depth = with_missing(depth_to_metres(depth, self.depth_scale), depth_mask)
             faults = sensor_faults("depth", depth_m)
             flags.update(faults)
             if switched_off("depth", faults, depth_m.size):
                 depth_m = None
                 off.add("depth")
+        if stream and self._health is not None:
+            flags.update(self._health.observe(rgb, seen_depth, seen_thermal))
         return rgb, depth_m, thermal, flags, frozenset(off)
 
     def _normalise(self, rgb, depth_m, thermal, flags, off=frozenset()) -> Normalised:
@@ -397,13 +429,16 @@ class Segmenter:
         norm.flags = {**flags, **norm.flags}
         return norm
 
-    def _run_network(self, norm: Normalised, timer: StageTimer, deadline: float | None) -> Segmentation:
-        labels, confidence = self.session.run(norm.image, norm.modalities)
+    def _run_network(self, norm: Normalised, timer: StageTimer, deadline: float | None,
+                     inputs: NDArray | None = None) -> Segmentation:
+        out = self.session.run(norm.image, norm.modalities, outputs=_OUTPUTS)
+        labels, confidence, logits = (out[k] for k in _OUTPUTS)
         timer.mark("infer")
         fault = self.session.output_fault(labels, confidence)
         if fault is None:
             result = Segmentation(labels=labels[0], confidence=confidence[0], classes=self.info.classes,
                                   modalities=norm.used, flags=norm.flags)
+            apply_confidence(result, logits, self.info.confidence_fit, self.unknown_below, inputs)
         else:
             result = Segmentation.unusable(self.size, self.info.classes, norm.used, norm.flags, fault.pixels)
             n = next(self._invalid_outputs)

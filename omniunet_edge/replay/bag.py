@@ -148,6 +148,9 @@ def replay_bag(
     """Segment every synchronised set of ``in_bag`` with ``seg`` (a Segmenter with a
     calibration: the frames are raw) and write the node's outputs to ``out_bag``.
 
+    The synchronised sets, in order, are a fresh stream
+    (:meth:`~omniunet_edge.segmenter.Segmenter.reset_stream`): a stuck camera is flagged.
+
     Args:
         topics: sensor ("rgb", "depth", "thermal") -> topic; missing ones take the defaults.
         modalities: the sensors to read (default all three; rgb and depth always). One
@@ -245,6 +248,7 @@ def replay_bag(
         plugin = StoragePlugin.MCAP if (storage or in_storage) == "mcap" else StoragePlugin.SQLITE3
         untrained = sha256_file(seg.model_path) if seg.info.untrained else None
         out = Output(ts, seg, out_names, summary, thermal_scale, void_cost, untrained)
+        seg.reset_stream()  # the bag is a stream of its own (health: a stuck camera, drift)
         existed = os.path.lexists(out_bag)  # only a bag this run makes is removed
         write_errors = (OSError, *_writer_errors())
         try:

@@ -27,6 +27,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+from collections import Counter
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from functools import cached_property
@@ -264,9 +265,10 @@ def replay_folder(seg, root: str | Path, out_dir: str | Path, *, figures: bool =
     ``warn`` is called once per sensor. Entries no frame uses (a depth file whose name
     pairs with no colour frame) are listed under ``"unused"`` and passed to ``warn``.
     ``on_frame(result, frames, registered)`` is called for each segmented frame (the video);
-    ``stamp`` marks every image as an untrained model's.
+    ``stamp`` marks every image as an untrained model's. The frames, in order, are a fresh
+    stream (:meth:`~omniunet_edge.segmenter.Segmenter.reset_stream`): a stuck camera is flagged.
     Returns the summary: per frame its timings, flags, modalities and class fractions, or
-    the reason it was skipped; and the counts.
+    the reason it was skipped; and the counts (``flags``: flag -> frames that carry it).
 
     Raises:
         InputError: the folder is not in either layout, a sensor asked for is missing for
@@ -293,6 +295,7 @@ def replay_folder(seg, root: str | Path, out_dir: str | Path, *, figures: bool =
             "model": str(seg.model_path), "untrained": seg.info.untrained, "providers": seg.providers,
             "modalities": list(mods), "complete": complete,
             "frames": len(ids), "segmented": len(done), "flagged": sum(bool(r["flags"]) for r in done),
+            "flags": dict(Counter(k for r in done for k in r["flags"])),
             "skipped": sum("error" in r for r in records), "not_reached": len(ids) - len(records),
             "mean_total_ms": float(np.mean([r["timings_ms"]["total"] for r in done])) if done else None,
             "missing": {m: gone for m, gone in missing.items() if gone},
@@ -307,6 +310,7 @@ def replay_folder(seg, root: str | Path, out_dir: str | Path, *, figures: bool =
         return summary
 
     finished = False
+    seg.reset_stream()  # the folder is a stream of its own (health: a stuck camera, drift)
     try:
         for i in (progress(ids) if progress else ids):
             try:
