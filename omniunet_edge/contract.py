@@ -17,7 +17,7 @@ name           dtype   shape                  meaning
 ``confidence`` float32 ``(1, H, W)``          max softmax probability after the resize
 ============== ======= ====================== =============================================
 
-Over 300 lines because it is the whole contract (names, shapes, metadata, class table,
+Long because it is the whole contract (names, shapes, metadata, class table,
 their parsing and validation): splitting it would give the contract two owners.
 """
 
@@ -83,6 +83,92 @@ KEY_OPSET = "omniunet.opset"
 KEY_PRECISION = "omniunet.precision"
 KEY_ARCHITECTURE = "omniunet.architecture"
 KEY_REFUSED_ENGINES = "omniunet.refused_engines"
+#: The confidence fit of ``omniunet-eval --fit-confidence`` (:class:`ConfidenceFit`, JSON).
+KEY_CONFIDENCE_FIT = "omniunet.confidence_fit"
+#: Temperatures a fit may store (outside: refused as corrupt), and its JSON object's fields.
+TEMPERATURE_RANGE = (0.05, 20.0)
+CONFIDENCE_FIT_FIELDS = ("temperature", "unknown_below", "ood_features", "ood_mean", "ood_std", "ood_threshold",
+                         "frames", "pixels")
+#: The per-frame statistics of the out-of-distribution score, in their order (the input's,
+#: then the logits'; per class ``logit_mean_<i>`` and ``logit_std_<i>``): :mod:`confidence` computes them.
+OOD_INPUT_FEATURES = ("rgb_mean", "rgb_sharpness", "depth_holes", "thermal_mean", "thermal_std")
+OOD_LOGIT_FEATURES = ("energy", "confidence_mean", "max_logit")
+
+
+def ood_feature_names(n_classes: int) -> tuple[str, ...]:
+    """The names of :data:`OOD_INPUT_FEATURES`, :data:`OOD_LOGIT_FEATURES` and the per-class
+    logit statistics of a model of ``n_classes``, in the order of the score's vector."""
+    return (*OOD_INPUT_FEATURES, *OOD_LOGIT_FEATURES, *(f"logit_mean_{i}" for i in range(n_classes)),
+            *(f"logit_std_{i}" for i in range(n_classes)))
+
+
+@dataclass(frozen=True)
+class ConfidenceFit:
+    """What ``omniunet-eval --fit-confidence`` measured on a labelled set (:mod:`confidence`
+    uses it): the temperature dividing the logits, the calibrated confidence below which a
+    pixel is unknown, and the per-frame statistics (mean, std) the out-of-distribution score
+    compares a frame with, and the score above which a frame is out of distribution."""
+
+    temperature: float
+    unknown_below: float
+    ood_features: tuple[str, ...]
+    ood_mean: tuple[float, ...]
+    ood_std: tuple[float, ...]
+    ood_threshold: float
+    frames: int
+    pixels: int
+
+    def to_json(self) -> str:
+        return json.dumps({k: list(v) if isinstance(v, tuple) else v
+                           for k, v in ((f, getattr(self, f)) for f in CONFIDENCE_FIT_FIELDS)})
+
+    @classmethod
+    def from_json(cls, text: str) -> ConfidenceFit:
+        """Raises: ValueError, KeyError, TypeError (read as malformed metadata)."""
+        d = json.loads(text)
+        if not isinstance(d, dict) or sorted(d) != sorted(CONFIDENCE_FIT_FIELDS):
+            raise ValueError(f"{KEY_CONFIDENCE_FIT} must be an object with exactly {', '.join(CONFIDENCE_FIT_FIELDS)},"
+                             f" got {quoted(d)}")
+        return cls(temperature=d["temperature"], unknown_below=d["unknown_below"],
+                   ood_features=tuple(d["ood_features"]), ood_mean=tuple(d["ood_mean"]), ood_std=tuple(d["ood_std"]),
+                   ood_threshold=d["ood_threshold"], frames=d["frames"], pixels=d["pixels"])
+
+    def validate(self, n_classes: int) -> None:
+        """Fail closed: every value in its range, the statistics those of this runtime for a
+        model of ``n_classes``.
+
+        Raises:
+            ModelError: naming the field.
+        """
+        def number(v: object) -> bool:
+            return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+        lo, hi = TEMPERATURE_RANGE
+        if not number(self.temperature) or not lo <= self.temperature <= hi:
+            raise ModelError(f"metadata {KEY_CONFIDENCE_FIT} temperature must be a number in [{lo}, {hi}],"
+                             f" got {quoted(self.temperature)}")
+        if not number(self.unknown_below) or not 0.0 <= self.unknown_below <= 1.0:
+            raise ModelError(f"metadata {KEY_CONFIDENCE_FIT} unknown_below must be a number in [0, 1],"
+                             f" got {quoted(self.unknown_below)}")
+        names = ood_feature_names(n_classes)
+        if self.ood_features != names:
+            raise ModelError(f"metadata {KEY_CONFIDENCE_FIT} ood_features {quoted(list(self.ood_features))} are not"
+                             f" this runtime's statistics for {n_classes} classes {quoted(list(names))}")
+        if len(self.ood_mean) != len(names) or not all(number(v) for v in self.ood_mean):
+            raise ModelError(f"metadata {KEY_CONFIDENCE_FIT} ood_mean must be {len(names)} finite numbers,"
+                             f" got {quoted(list(self.ood_mean))}")
+        if len(self.ood_std) != len(names) or not all(number(v) and v > 0 for v in self.ood_std):
+            raise ModelError(f"metadata {KEY_CONFIDENCE_FIT} ood_std must be {len(names)} finite numbers > 0,"
+                             f" got {quoted(list(self.ood_std))}")
+        if not number(self.ood_threshold) or self.ood_threshold <= 0:
+            raise ModelError(f"metadata {KEY_CONFIDENCE_FIT} ood_threshold must be a finite number > 0,"
+                             f" got {quoted(self.ood_threshold)}")
+        for name in ("frames", "pixels"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ModelError(f"metadata {KEY_CONFIDENCE_FIT} {name} must be an integer >= 1, got {quoted(v)}")
+
+
 #: Engines the export can measure a lowered graph on and refuse (``ModelInfo.refused_engines``).
 ENGINES = ("onnxruntime", "openvino")
 PRECISIONS = ("fp32", "fp16", "int8")
@@ -256,6 +342,9 @@ class ModelInfo:
     #: gate (an INT8 graph runs each engine's own integer kernels): the runtime does not run
     #: it on them.
     refused_engines: tuple[str, ...] = ()
+    #: The confidence fit (``omniunet-eval --fit-confidence``); None where the model has none
+    #: (its confidence is then the graph's raw max-softmax).
+    confidence_fit: ConfidenceFit | None = None
 
     @property
     def n_classes(self) -> int:
@@ -283,6 +372,8 @@ class ModelInfo:
             meta[KEY_OPSET] = str(self.opset)
         if self.refused_engines:
             meta[KEY_REFUSED_ENGINES] = json.dumps(list(self.refused_engines))
+        if self.confidence_fit is not None:
+            meta[KEY_CONFIDENCE_FIT] = self.confidence_fit.to_json()
         return meta
 
     @classmethod
@@ -326,6 +417,7 @@ class ModelInfo:
                 precision=meta.get(KEY_PRECISION, "fp32"),
                 architecture=json.loads(meta[KEY_ARCHITECTURE]) if KEY_ARCHITECTURE in meta else None,
                 refused_engines=tuple(str(e) for e in json.loads(meta.get(KEY_REFUSED_ENGINES, "[]"))),
+                confidence_fit=ConfidenceFit.from_json(meta[KEY_CONFIDENCE_FIT]) if KEY_CONFIDENCE_FIT in meta else None,
             )
             if meta[KEY_UNTRAINED] not in ("true", "false"):
                 raise ValueError(f"{KEY_UNTRAINED} must be 'true' or 'false', got {quoted(meta[KEY_UNTRAINED])}")
@@ -369,4 +461,6 @@ class ModelInfo:
         unknown = [e for e in self.refused_engines if e not in ENGINES]
         if unknown:
             raise ModelError(f"metadata {KEY_REFUSED_ENGINES} names unknown engines {quoted(unknown)}; known: {list(ENGINES)}")
+        if self.confidence_fit is not None:
+            self.confidence_fit.validate(self.n_classes)
 

@@ -58,6 +58,9 @@ THERMAL_DRIFT = "thermal_drift"
 #: of bad pixels. The map is unusable: every pixel is label 0 (void/unknown) with confidence
 #: 0, ``Segmentation.usable`` is False and ``cost_map()`` is ``result.UNKNOWN_COST`` everywhere.
 MODEL_OUTPUT_INVALID = "model_output_invalid"
+#: The frame is unlike the set the model's confidence was fitted on: its ``ood_score`` is above
+#: the fit's threshold (:mod:`confidence`; value 1). The map is still returned.
+OUT_OF_DISTRIBUTION = "out_of_distribution"
 
 # -- timing -------------------------------------------------------------------------------
 #: The result took longer than its deadline (it is still returned).

@@ -238,3 +238,63 @@ def is_qdq(path: str | Path) -> bool:
         OSError, ValueError: as :func:`graph_op_types`.
     """
     return "DequantizeLinear" in graph_op_types(path).values()
+
+
+def _key_bytes(number: int, wire: int) -> bytes:
+    return _varint_bytes(number << 3 | wire)
+
+
+def _varint_bytes(n: int) -> bytes:
+    out = bytearray()
+    while True:
+        b = n & 0x7F
+        n >>= 7
+        out.append(b | (0x80 if n else 0))
+        if not n:
+            return bytes(out)
+
+
+def _metadata_entry(key: str, value: str) -> bytes:
+    body = b"".join(_key_bytes(num, 2) + _varint_bytes(len(v)) + v
+                    for num, v in ((_ENTRY_KEY, key.encode()), (_ENTRY_VALUE, value.encode())))
+    return _key_bytes(_MODEL_METADATA, 2) + _varint_bytes(len(body)) + body
+
+
+def with_metadata(src: str | Path, out: BinaryIO, entries: dict[str, str]) -> None:
+    """Write into ``out`` the model ``src`` with its ``metadata_props`` entries ``entries``
+    set: every top-level field copied byte for byte (the graph and its weights untouched),
+    an existing entry of one of those keys left out, the new entries appended (a protobuf
+    repeated field may be split across the message). Only for self-contained files: the
+    exports are.
+
+    Raises:
+        OSError, ValueError: as :func:`metadata`.
+    """
+    with _open(src) as f:
+        size = os.fstat(f.fileno()).st_size
+        while f.tell() < size:
+            start = f.tell()
+            key = _file_varint(f)
+            number, wire = key >> 3, key & 7
+            if wire == 0:
+                _file_varint(f)
+                end = f.tell()
+            elif wire in (1, 5):
+                end = f.tell() + (8 if wire == 1 else 4)
+            elif wire == 2:
+                n = _file_varint(f)
+                end = f.tell() + n
+            else:
+                raise ValueError(f"wire type {wire} is not in protobuf 3")
+            if end > size:
+                raise ValueError("truncated field")
+            f.seek(start)
+            raw = f.read(end - start)
+            if number == _MODEL_METADATA and wire == 2:
+                body = memoryview(raw)[len(raw) - n:]
+                name = next((_text(v) for enum, ewire, v in _fields(body) if ewire == 2 and enum == _ENTRY_KEY), "")
+                if name in entries:
+                    continue
+            out.write(raw)
+    for k, v in entries.items():
+        out.write(_metadata_entry(k, v))

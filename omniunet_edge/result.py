@@ -53,6 +53,29 @@ class Segmentation:
     timings: dict[str, float] = field(default_factory=dict)  # ms per stage
     deadline_ms: float | None = None  # the deadline this frame was given, if any
     late: bool = False  # total time exceeded deadline_ms (also flagged "late")
+    #: (H, W) bool: calibrated confidence below the model's fitted ``unknown_below`` (or the
+    #: caller's): the cost map gives these pixels UNKNOWN_COST (:mod:`confidence`). None: no rule.
+    unknown: NDArray[np.bool_] | None = None
+    #: How far this frame is from the calibration set (:func:`confidence.ood_score`; higher is
+    #: further); None where the model carries no confidence fit or the map is unusable.
+    ood_score: float | None = None
+    #: ``ood_score`` above the fit's threshold (also flagged ``out_of_distribution``).
+    out_of_distribution: bool = False
+    #: The temperature the confidence was calibrated with; None: the graph's raw max-softmax.
+    temperature: float | None = None
+    #: The graph's raw max-softmax where ``confidence`` is calibrated (else None: it is ``confidence``).
+    raw_confidence: NDArray[np.float32] | None = None
+    #: (C, h, w) float32 logits at the output stride, and the frame's out-of-distribution
+    #: statistics (:func:`confidence.frame_features`), for the fit; None on an unusable map.
+    logits: NDArray[np.float32] | None = None
+    ood_features: NDArray[np.float64] | None = None
+
+    @property
+    def unknown_fraction(self) -> float:
+        """Fraction of the map's pixels that are unknown (1.0 for an unusable map)."""
+        if not self.usable:
+            return 1.0
+        return float(self.unknown.mean()) if self.unknown is not None and self.unknown.size else 0.0
 
     @classmethod
     def unusable(cls, size: tuple[int, int], classes: tuple[TerrainClass, ...], modalities: tuple[str, ...],
@@ -96,8 +119,9 @@ class Segmentation:
         return cv2.addWeighted(self.colorize(), float(alpha), np.asarray(rgb), 1.0 - float(alpha), 0.0)
 
     def cost_map(self, void_cost: float | None = None) -> NDArray[np.float32]:
-        """(H, W) float32 traversal cost of every pixel, from the class table; an unusable
-        map (:attr:`usable` False) costs :data:`UNKNOWN_COST` everywhere.
+        """(H, W) float32 traversal cost of every pixel, from the class table; an unknown
+        pixel (:attr:`unknown`) costs :data:`UNKNOWN_COST`, and an unusable map (:attr:`usable`
+        False) costs it everywhere.
 
         Args:
             void_cost: cost of class 0 (void/unknown), a finite number >= 0; default the table's.
@@ -116,7 +140,10 @@ class Segmentation:
             if cost is None:
                 raise ModelError(f"class {c.index} ({c.name}) has no traversal cost in the model's class table")
             costs.append(cost)
-        return np.asarray(costs, dtype=np.float32)[self.labels]
+        cost = np.asarray(costs, dtype=np.float32)[self.labels]
+        if self.unknown is not None:
+            cost[self.unknown] = UNKNOWN_COST
+        return cost
 
     def save(self, path: str | Path) -> Path:
         """``.png``/``.jpg``/``.jpeg``/``.bmp``: the coloured map; ``.npz``: labels,

@@ -70,12 +70,16 @@ from .normalise import Normalised, normalise
 from .providers import CUDAConfig, OpenVINOConfig, TensorRTConfig
 from .registration import REALSENSE_DEPTH_SCALE, Registrar, Sampling, depth_to_metres
 from .result import Segmentation
+from .confidence import apply as apply_confidence, input_features
+from .contract import OUTPUT_CONFIDENCE, OUTPUT_LABELS, OUTPUT_LOGITS
 from .backends import Backend, open_backend
 from .health import StreamHealth
 from .timing import STAGES, RollingStats, StageTimer
 
 log = logging.getLogger(__name__)
 
+#: What each frame fetches from the graph: the logits feed the confidence fit (:mod:`confidence`).
+_OUTPUTS = (OUTPUT_LABELS, OUTPUT_CONFIDENCE, OUTPUT_LOGITS)
 #: Flag set on a result that missed its deadline (value: 1); the name is :mod:`flags`'.
 FLAG_LATE = LATE
 
@@ -120,6 +124,10 @@ class Segmenter:
             offset drifting, a depth stream gone to zeros are flagged (:mod:`~omniunet_edge.health`).
             False for unrelated frames; :meth:`reset_stream` starts a new stream.
 
+        unknown_below: a pixel whose (calibrated) confidence is below this, a number in
+            [0, 1], is ``unknown`` (cost ``UNKNOWN_COST``); default the model's confidence fit's
+            (``omniunet-eval --fit-confidence``; :mod:`~omniunet_edge.confidence`), none without one.
+
     Every setting is checked here, before the model loads, so that a wrong one fails once
     with its name instead of on every frame.
 
@@ -151,6 +159,7 @@ class Segmenter:
         stats_window: int = 1000,
         deadline_ms: float | None = None,
         stream: bool = True,
+        unknown_below: float | None = None,
     ) -> None:
         if not isinstance(model_path, (str, os.PathLike)):
             raise ModelError(f"model_path must be the path of an .onnx file, got {type(model_path).__name__}")
@@ -159,6 +168,10 @@ class Segmenter:
         depth_scale = check_positive_number("depth_scale", depth_scale)
         bgr = check_flag("bgr", bgr)
         stats_window = check_count("stats_window", stats_window)
+        if unknown_below is not None and (not isinstance(unknown_below, (int, float)) or isinstance(unknown_below, bool)
+                                          or not 0.0 <= unknown_below <= 1.0):
+            raise InputError(f"unknown_below must be a number in [0, 1] or None, got {unknown_below!r}")
+        self.unknown_below = unknown_below
         self._health = StreamHealth() if check_flag("stream", stream) else None
         if isinstance(calibration, (str, os.PathLike)):
             calibration = Calibration.load(calibration)
@@ -341,8 +354,9 @@ class Segmenter:
             grid = self._on_model_grid(rgb, depth, thermal, invalid, registered, stream=True)
         timer.mark("register")
         norm = self._normalise(*grid)
+        inputs = input_features(*grid[:3])
         timer.mark("normalise")
-        return self._run_network(norm, timer, deadline)
+        return self._run_network(norm, timer, deadline, inputs)
 
     def _on_model_grid(self, rgb, depth, thermal, invalid, registered: bool, stream: bool = False):
         """Checked frames on the model grid: (rgb, depth metres, thermal, flags, sensors
@@ -415,13 +429,16 @@ class Segmenter:
         norm.flags = {**flags, **norm.flags}
         return norm
 
-    def _run_network(self, norm: Normalised, timer: StageTimer, deadline: float | None) -> Segmentation:
-        labels, confidence = self.session.run(norm.image, norm.modalities)
+    def _run_network(self, norm: Normalised, timer: StageTimer, deadline: float | None,
+                     inputs: NDArray | None = None) -> Segmentation:
+        out = self.session.run(norm.image, norm.modalities, outputs=_OUTPUTS)
+        labels, confidence, logits = (out[k] for k in _OUTPUTS)
         timer.mark("infer")
         fault = self.session.output_fault(labels, confidence)
         if fault is None:
             result = Segmentation(labels=labels[0], confidence=confidence[0], classes=self.info.classes,
                                   modalities=norm.used, flags=norm.flags)
+            apply_confidence(result, logits, self.info.confidence_fit, self.unknown_below, inputs)
         else:
             result = Segmentation.unusable(self.size, self.info.classes, norm.used, norm.flags, fault.pixels)
             n = next(self._invalid_outputs)

@@ -46,6 +46,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--csv", type=Path, help="write the per-class table as CSV here (.csv)")
     p.add_argument("--confusion", type=Path, default=Path("confusion.png"),
                    help=f"confusion-matrix image ({', '.join(IMAGE_OUTPUTS)}; default %(default)s)")
+    p.add_argument("--reliability", type=Path,
+                   help=f"reliability-diagram image ({', '.join(IMAGE_OUTPUTS)}; default: beside --confusion,"
+                   " <name>_reliability.png)")
+    p.add_argument("--fit-confidence", action="store_true",
+                   help="fit the confidence on this set (temperature, unknown threshold, out-of-distribution"
+                   " statistics: omniunet_edge.confidence) and write a calibrated copy of the model to -o")
+    p.add_argument("-o", "--output", type=Path, help="the calibrated copy's path (.onnx), with --fit-confidence")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
@@ -63,7 +70,12 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     modalities = parse_modalities(parser, args.modalities)
+    if args.reliability is None:
+        args.reliability = args.confusion.with_name(f"{args.confusion.stem}_reliability{args.confusion.suffix}")
+    if args.fit_confidence != (args.output is not None):
+        parser.error("--fit-confidence and -o/--output go together: -o names the calibrated copy it writes")
     setup_logging(logging.WARNING)
+    from ..eval.calibrate import FitSamples, fit, write_calibrated
     from ..eval.metrics import evaluate
     from ..eval.report import format_report, write_outputs
     from ..frames import LabelledSet
@@ -79,9 +91,13 @@ def main(argv: list[str] | None = None) -> int:
         if args.csv is not None:
             check_output(args.csv, (".csv",), "--csv")
         check_output(args.confusion, IMAGE_OUTPUTS, "--confusion")
-        check_distinct({"--json": args.json, "--csv": args.csv, "--confusion": args.confusion})
-        check_not_into({"--json": args.json, "--csv": args.csv, "--confusion": args.confusion},
-                       {"--data": args.data, "--model": args.model, "--split": args.split})
+        check_output(args.reliability, IMAGE_OUTPUTS, "--reliability")
+        if args.output is not None:
+            check_output(args.output, (".onnx",), "-o")
+        outputs = {"--json": args.json, "--csv": args.csv, "--confusion": args.confusion,
+                   "--reliability": args.reliability, "-o": args.output}
+        check_distinct(outputs)
+        check_not_into(outputs, {"--data": args.data, "--model": args.model, "--split": args.split})
         ds = LabelledSet(args.data)
         ds.ids(args.split)
         missing = ds.missing_folders(modalities)
@@ -91,15 +107,28 @@ def main(argv: list[str] | None = None) -> int:
                              f" {','.join(modalities)}; to score without it, give --modalities {keep}")
         seg = Segmenter(args.model, device=args.device, backend=args.backend,
                         flush_denormals=OWN_PROCESS_FLUSH_DENORMALS)
-        ev = evaluate(seg, args.data, split=args.split, modalities=modalities, limit=args.limit, progress=progress)
+        samples = FitSamples() if args.fit_confidence else None
+        ev = evaluate(seg, args.data, split=args.split, modalities=modalities, limit=args.limit, progress=progress,
+                      fit_samples=samples)
+        if samples is not None:
+            fitted = fit(samples, seg.info.n_classes)
+            write_calibrated(args.model, args.output, fitted.fit)
+            ev.confidence_fit = {**fitted.to_dict(), "output": str(args.output)}
         extra = {"model": str(args.model), "data": str(args.data), "model_modalities": list(seg.info.modalities),
                  "providers": seg.providers, "untrained": seg.info.untrained}
-        write_outputs(ev, json_path=args.json, csv_path=args.csv, confusion_path=args.confusion, extra=extra)
+        write_outputs(ev, json_path=args.json, csv_path=args.csv, confusion_path=args.confusion, extra=extra,
+                      reliability_path=args.reliability)
     except (OmniUnetError, OSError) as exc:  # OSError: a write below the library's own checks
         print(f"omniunet-eval: {one_line(str(exc), 4000)}", file=sys.stderr)
         return 1
     print(format_report(ev))
-    print(f"\nconfusion matrix: {args.confusion}" + (f"; JSON: {args.json}" if args.json else "")
+    if ev.confidence_fit is not None:
+        f = ev.confidence_fit
+        print(f"\nconfidence fit on {f['frames']} frames, {f['pixels']} pixels: temperature {f['temperature']:.4g},"
+              f" unknown below {f['unknown_below']:.2f}, out-of-distribution score above {f['ood_threshold']:.3g};"
+              f" NLL {f['nll_uncalibrated']:.4f} -> {f['nll']:.4f}; wrote {args.output}")
+    print(f"\nconfusion matrix: {args.confusion}; reliability diagram: {args.reliability}"
+          + (f"; JSON: {args.json}" if args.json else "")
           + (f"; CSV: {args.csv}" if args.csv else ""))
     return 0
 

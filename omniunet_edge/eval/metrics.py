@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
+from ..confidence import Reliability
 from ..contract import TerrainClass
 from ..errors import InputError
 from ..frames import LabelledSet, read_mask
@@ -92,6 +93,33 @@ class Evaluation:
     #: Per sensor, the number of images where the network actually used it (a missing file,
     #: a flagged frame or a model without its tokenizer switches it off).
     modality_images: dict[str, int] = field(default_factory=dict)
+    #: Confidence against correctness over the non-void pixels (:class:`~omniunet_edge.confidence.Reliability`):
+    #: the map's confidence as the model gives it (calibrated where the model carries a fit),
+    #: and the graph's raw max-softmax; the temperature applied (None: none).
+    reliability: Reliability = field(default_factory=Reliability)
+    reliability_raw: Reliability = field(default_factory=Reliability)
+    temperature: float | None = None
+    #: The fit made on this set (``--fit-confidence``), as :meth:`Fitted.to_dict`; None: none.
+    confidence_fit: dict | None = None
+
+    def add_confidence(self, gt: NDArray, result) -> None:
+        """One map's confidence against its correctness, void ground truth skipped."""
+        counted = gt != 0
+        correct = result.labels == gt
+        self.reliability.add(result.confidence, correct, counted)
+        raw = result.raw_confidence if result.raw_confidence is not None else result.confidence
+        self.reliability_raw.add(raw, correct, counted)
+        if result.temperature is not None:
+            self.temperature = result.temperature
+
+    def calibration(self) -> dict:
+        """``{ece, ece_uncalibrated, bins, ...}``: the expected calibration error (15 bins,
+        void skipped) of the confidence as given and of the raw max-softmax, the bins of the
+        reliability diagram, the temperature and the pixels counted."""
+        return {"ece": self.reliability.ece(), "ece_uncalibrated": self.reliability_raw.ece(),
+                "bins": self.reliability.table(), "bins_uncalibrated": self.reliability_raw.table(),
+                "temperature": self.temperature, "pixels": self.reliability.pixels,
+                **({"fit": self.confidence_fit} if self.confidence_fit is not None else {})}
 
     def add(self, image_id: str, gt: NDArray, pred: NDArray, used: Iterable[str] | None = None) -> None:
         self.ids.append(image_id)
@@ -146,6 +174,7 @@ class Evaluation:
             "classes": [{"index": c.index, "name": c.name} for c in self.classes],
             "readings": {r: self.reading(r) for r in READINGS},
             "confusion": self.total_confusion.tolist(),
+            "calibration": self.calibration(),
         }
 
 
@@ -157,6 +186,7 @@ def evaluate(
     modalities: Iterable[str] = ("rgb", "depth", "thermal"),
     limit: int | None = None,
     progress: Callable[[Iterable], Iterable] | None = None,
+    fit_samples=None,
 ) -> Evaluation:
     """Segment every image of a labelled set with ``seg`` (a Segmenter) and score it.
 
@@ -164,6 +194,8 @@ def evaluate(
         modalities: sensors to feed; a sensor left out, or whose file is missing, is
             given as absent, so the model runs on the rest (RUGD: ``("rgb",)``).
         progress: wraps the id list (a progress bar).
+        fit_samples: a :class:`~omniunet_edge.eval.calibrate.FitSamples` to keep each frame's
+            share of a confidence fit in (``--fit-confidence``).
 
         limit: the first ``limit`` images (>= 1) only.
 
@@ -182,12 +214,18 @@ def evaluate(
         raise InputError(f"{ds.root} has no {' or '.join(missing)} folder for the modalities {','.join(modalities)};"
                          " leave the sensor out of the modalities to score without it")
     ev = Evaluation(seg.info.classes, modalities=modalities)
+    rng = np.random.default_rng(0)
     for i in (progress(ids) if progress else ids):
         try:
             frames = ds.frames(i, modalities)
             gt = read_mask(ds.mask(i), seg.info.classes)
             result = seg.segment_registered(*frames)
             ev.add(i, gt, result.labels, result.modalities)
+            ev.add_confidence(gt, result)
+            if fit_samples is not None:
+                from .calibrate import sample
+
+                sample(fit_samples, gt, result, rng)
         except InputError as exc:
             raise InputError(f"image {i}: {exc}") from None
     return ev

@@ -103,7 +103,22 @@ def format_report(ev: Evaluation) -> str:
                 line += f"   paper {pvals[key]:.2f}"
             lines.append(line)
         lines.append(f"{'pooled PA':<16}{_pct(r['total_pa_pooled']):>8}")
+    lines.append("")
+    lines.append(calibration_line(ev))
     return "\n".join(lines)
+
+
+def calibration_line(ev: Evaluation) -> str:
+    """The confidence's ECE (15 bins, void skipped), and the raw max-softmax's where calibrated."""
+    def f(v: float | None) -> str:
+        return "-" if v is None else f"{v:.4f}"
+
+    line = f"calibration: ECE {f(ev.reliability.ece())} over {ev.reliability.pixels} non-void pixels, 15 bins"
+    if ev.temperature is not None:
+        line += f"; temperature {ev.temperature:.4g}, raw max-softmax ECE {f(ev.reliability_raw.ece())}"
+    else:
+        line += " (the graph's raw max-softmax: no confidence fit in the model)"
+    return line
 
 
 def csv_text(ev: Evaluation) -> str:
@@ -186,8 +201,50 @@ def confusion_image(ev: Evaluation, cell: int = 44) -> np.ndarray:
     return img
 
 
+def reliability_image(ev: Evaluation, size: int = 360) -> np.ndarray:
+    """The reliability diagram, BGR uint8: per confidence bin (15, void skipped) the
+    accuracy of the map's confidence as given (filled bars) and of the graph's raw
+    max-softmax (outlined, where the model is calibrated), against the diagonal of perfect
+    calibration, with both ECEs."""
+    m, top = 44, 36
+    w = h = size
+    img = np.full((top + h + m, m + w + 16, 3), 255, np.uint8)
+    x0, y0 = m, top + h  # the plot's origin (confidence 0, accuracy 0)
+    font = cv2.FONT_HERSHEY_SIMPLEX
+
+    def pt(conf: float, acc: float) -> tuple[int, int]:
+        return int(round(x0 + conf * w)), int(round(y0 - acc * h))
+
+    cal, raw = ev.reliability.table(), ev.reliability_raw.table()
+    for row in cal:
+        if row["accuracy"] is not None:
+            cv2.rectangle(img, pt(row["lower"], row["accuracy"]), pt(row["upper"], 0), (200, 120, 40), -1)
+    if ev.temperature is not None:
+        for row in raw:
+            if row["accuracy"] is not None:
+                cv2.rectangle(img, pt(row["lower"], row["accuracy"]), pt(row["upper"], 0), (40, 40, 200), 1)
+    cv2.line(img, pt(0, 0), pt(1, 1), (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.rectangle(img, pt(0, 1), pt(1, 0), (0, 0, 0), 1)
+    for v in (0.0, 0.5, 1.0):
+        cv2.putText(img, f"{v:.1f}", (pt(v, 0)[0] - 10, y0 + 16), font, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.putText(img, f"{v:.1f}", (6, pt(0, v)[1] + 4), font, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(img, "confidence", (x0 + w // 2 - 40, y0 + 34), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+
+    def pct(v: float | None) -> str:
+        return "-" if v is None else f"{v:.3f}"
+
+    title = f"ECE {pct(ev.reliability.ece())}"
+    if ev.temperature is not None:
+        title += f" (T {ev.temperature:.3g}; raw {pct(ev.reliability_raw.ece())}, outlined)"
+    cv2.putText(img, title, (6, 16), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(img, f"accuracy per bin, {ev.reliability.pixels} pixels, void skipped", (6, 30), font, 0.4,
+                (0, 0, 0), 1, cv2.LINE_AA)
+    return img
+
+
 def write_outputs(ev: Evaluation, *, json_path: Path | None = None, csv_path: Path | None = None,
-                  confusion_path: Path | None = None, extra: dict | None = None) -> None:
+                  confusion_path: Path | None = None, extra: dict | None = None,
+                  reliability_path: Path | None = None) -> None:
     """The JSON (``extra`` first, then :meth:`Evaluation.to_dict`), the CSV and the
     confusion PNG, each written atomically. Every file's content is made before the first
     is written, so a failure in the figures leaves no file behind.
@@ -202,5 +259,7 @@ def write_outputs(ev: Evaluation, *, json_path: Path | None = None, csv_path: Pa
         files.append((Path(csv_path), csv_text(ev).encode()))
     if confusion_path:
         files.append((Path(confusion_path), _encode(confusion_image(ev), Path(confusion_path))))
+    if reliability_path:
+        files.append((Path(reliability_path), _encode(reliability_image(ev), Path(reliability_path))))
     for path, data in files:
         _write_atomic(path, data)
