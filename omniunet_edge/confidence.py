@@ -327,3 +327,15 @@ def apply(result, logits: NDArray, fit: ConfidenceFit | None, unknown_below: flo
     threshold = unknown_below if unknown_below is not None else (fit.unknown_below if fit is not None else None)
     if threshold is not None:
         result.unknown = result.confidence < threshold
+
+
+def summary(result) -> dict:
+    """What a report says of one map's confidence (``omniunet-segment --json``, the replay,
+    ``/diagnostics``): the temperature applied (None: raw), the unknown fraction, the
+    out-of-distribution score (None: no fit) and flag. Duck-typed: a result-like object
+    without them (a test's) reads as uncalibrated."""
+    score = getattr(result, "ood_score", None)
+    return {"temperature": getattr(result, "temperature", None),
+            "unknown_fraction": round(float(getattr(result, "unknown_fraction", 0.0)), 6),
+            "ood_score": None if score is None else round(score, 4),
+            "out_of_distribution": bool(getattr(result, "out_of_distribution", False))}

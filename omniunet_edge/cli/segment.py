@@ -20,6 +20,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..confidence import summary as confidence_summary
 from ..eval.figure import stamp_untrained
 from ..replay.folder import class_fractions
 from ..errors import InputError, ModelError, OmniUnetError, one_line
@@ -217,6 +218,7 @@ def main(argv: list[str] | None = None) -> int:
         "flags": result.flags,
         "timings_ms": {k: round(v, 2) for k, v in result.timings.items()},
         "class_fractions": class_fractions(result),
+        **confidence_summary(result),
     }
     if args.json:
         print(json.dumps(summary, indent=2))

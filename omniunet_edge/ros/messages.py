@@ -20,6 +20,7 @@ from numpy.typing import NDArray
 
 from ..checks import OPTRIS_16BIT
 from ..errors import InputError
+from ..confidence import summary as confidence_summary
 from ..result import Segmentation
 
 #: encoding -> (dtype, channels)
@@ -35,8 +36,11 @@ TOPIC_RAW = "raw_segmentation_mask"
 TOPIC_COLOURED = "colored_segmentation_mask"
 TOPIC_COST = "cost_map"
 TOPIC_CONFIDENCE = "confidence"
+#: The unknown pixels (``Segmentation.unknown``: calibrated confidence below the fitted
+#: threshold), mono8: 255 unknown, 0 known (all 255 on an unusable map).
+TOPIC_UNKNOWN = "unknown_mask"
 #: Every image topic the node publishes, in this order.
-OUTPUT_TOPICS = (TOPIC_RAW, TOPIC_COLOURED, TOPIC_COST, TOPIC_CONFIDENCE)
+OUTPUT_TOPICS = (TOPIC_RAW, TOPIC_COLOURED, TOPIC_COST, TOPIC_CONFIDENCE, TOPIC_UNKNOWN)
 #: The geometry of those images (sensor_msgs/CameraInfo): the colour camera's intrinsics
 #: with the registration crop applied (:func:`camera_info`); the images' sibling, as
 #: image_transport pairs an image with ``camera_info`` in its namespace.
@@ -230,15 +234,25 @@ def stamp_seconds(header) -> float:
     return float(header.stamp.sec) + 1e-9 * float(header.stamp.nanosec)
 
 
+def unknown_mask(result: Segmentation) -> NDArray[np.uint8]:
+    """(H, W) uint8: 255 where the pixel is unknown (every pixel of an unusable map), else 0."""
+    if not result.usable:
+        return np.full(result.labels.shape, 255, np.uint8)
+    if result.unknown is None:
+        return np.zeros(result.labels.shape, np.uint8)
+    return result.unknown.astype(np.uint8) * np.uint8(255)
+
+
 def output_images(result: Segmentation, header, make: Callable[[], object],
                   void_cost: float | None = None) -> dict[str, object]:
-    """The four output messages of one result, keyed by topic: class ids (mono8), the map in
-    class colours (rgb8), traversal cost (32FC1) and confidence (32FC1); each carries the
-    colour frame's header."""
+    """The output messages of one result, keyed by topic: class ids (mono8), the map in
+    class colours (rgb8), traversal cost (32FC1), confidence (32FC1) and the unknown mask
+    (mono8, :func:`unknown_mask`); each carries the colour frame's header."""
     out = {
         TOPIC_RAW: fill_image(make(), result.labels, "mono8", header),
         TOPIC_COLOURED: fill_image(make(), result.colorize(), "rgb8", header),
         TOPIC_CONFIDENCE: fill_image(make(), result.confidence, "32FC1", header),
+        TOPIC_UNKNOWN: fill_image(make(), unknown_mask(result), "mono8", header),
     }
     if all(c.cost is not None for c in result.classes) or void_cost is not None:
         out[TOPIC_COST] = fill_image(make(), result.cost_map(void_cost), "32FC1", header)
@@ -289,6 +303,8 @@ def _diagnostic(result: Segmentation | None, stats: Mapping[str, Mapping[str, fl
     assert result is not None
     values = [(f"{k}_ms", f"{v:.2f}") for k, v in result.timings.items()] + values
     values.append(("modalities", ",".join(result.modalities)))
+    values += [(k, "none" if v is None else str(v).lower() if isinstance(v, bool) else str(v))
+               for k, v in confidence_summary(result).items()]
     values += [(f"flag_{k}", str(v)) for k, v in result.flags.items()]
     if not result.usable:
         return Diagnostic(2, "model output invalid: the map is unusable (void, maximum cost)", tuple(values))

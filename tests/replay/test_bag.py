@@ -24,8 +24,8 @@ Header = TS.types["std_msgs/msg/Header"]
 Time = TS.types["builtin_interfaces/msg/Time"]
 T0 = 1_700_000_000
 #: The output topics as the bag stores them (the node in the root namespace).
-RAW, COLOURED, CONFIDENCE, COST, INFO = (rm.resolve_topic(t) for t in (
-    rm.TOPIC_RAW, rm.TOPIC_COLOURED, rm.TOPIC_CONFIDENCE, rm.TOPIC_COST, rm.TOPIC_CAMERA_INFO))
+RAW, COLOURED, CONFIDENCE, COST, INFO, UNKNOWN = (rm.resolve_topic(t) for t in (
+    rm.TOPIC_RAW, rm.TOPIC_COLOURED, rm.TOPIC_CONFIDENCE, rm.TOPIC_COST, rm.TOPIC_CAMERA_INFO, rm.TOPIC_UNKNOWN))
 DIAG = rm.TOPIC_DIAGNOSTICS
 
 
@@ -85,7 +85,7 @@ def test_bag_replay_equals_the_segmenter(tmp_path, seg, storage):
     assert (summary.synchronised, summary.segmented, len(summary.failed), len(summary.dropped)) == (4, 4, 0, 0)
     assert any(p.suffix == (".mcap" if storage == "mcap" else ".db3") for p in (tmp_path / "out").iterdir())
     got = read_bag(tmp_path / "out")
-    assert {t: len(v) for t, v in got.items()} == {t: 4 for t in (RAW, COLOURED, CONFIDENCE, COST, INFO, DIAG)}
+    assert {t: len(v) for t, v in got.items()} == {t: 4 for t in (RAW, COLOURED, CONFIDENCE, COST, INFO, DIAG, UNKNOWN)}
     for i, f in enumerate(frames):
         ref = seg.segment(f.rgb, np.round(f.depth * 1000).astype(np.uint16), f.thermal)
         bag_time, raw = got[RAW][i]

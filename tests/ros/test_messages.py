@@ -127,7 +127,7 @@ def test_messages_in_segmenter_out(seg):
     direct = seg.segment(s.rgb, mm, (raw_t.astype(np.float32) * np.float32(0.1) + np.float32(-100.0)))
     assert np.array_equal(result.labels, direct.labels)
     out = rm.output_images(result, colour.header, blank)
-    assert set(out) == {rm.TOPIC_RAW, rm.TOPIC_COLOURED, rm.TOPIC_COST, rm.TOPIC_CONFIDENCE}
+    assert set(out) == {rm.TOPIC_RAW, rm.TOPIC_COLOURED, rm.TOPIC_COST, rm.TOPIC_CONFIDENCE, rm.TOPIC_UNKNOWN}
     assert np.array_equal(rm.image_to_array(out[rm.TOPIC_RAW]), result.labels)
     assert np.array_equal(rm.image_to_array(out[rm.TOPIC_COLOURED]), result.colorize())
     assert np.array_equal(rm.image_to_array(out[rm.TOPIC_COST]), result.cost_map())
@@ -177,7 +177,7 @@ def test_node_shell_imports_with_ros2():
     sys.path.insert(0, str(ROS2))
     from omniunet_ros import node
 
-    assert node.OUTPUTS == (rm.TOPIC_RAW, rm.TOPIC_COLOURED, rm.TOPIC_COST, rm.TOPIC_CONFIDENCE)
+    assert node.OUTPUTS == (rm.TOPIC_RAW, rm.TOPIC_COLOURED, rm.TOPIC_COST, rm.TOPIC_CONFIDENCE, rm.TOPIC_UNKNOWN)
 
 
 def test_topics_resolve_as_ros_2_resolves_them():
