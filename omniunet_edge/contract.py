@@ -26,6 +26,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -83,6 +84,12 @@ KEY_OPSET = "omniunet.opset"
 KEY_PRECISION = "omniunet.precision"
 KEY_ARCHITECTURE = "omniunet.architecture"
 KEY_REFUSED_ENGINES = "omniunet.refused_engines"
+#: The frames the export recorded beside the model (:mod:`omniunet_edge.recorded`): a JSON
+#: object ``{"file", "sha256", "frames", "source"}`` (``ModelInfo.evidence``).
+KEY_EVIDENCE = "omniunet.evidence"
+#: The fields of ``omniunet.evidence``, and the most frames an export records.
+EVIDENCE_FIELDS = ("file", "sha256", "frames", "source")
+EVIDENCE_MAX_FRAMES = 4
 #: The confidence fit of ``omniunet-eval --fit-confidence`` (:class:`ConfidenceFit`, JSON).
 KEY_CONFIDENCE_FIT = "omniunet.confidence_fit"
 #: Temperatures a fit may store (outside: refused as corrupt), and its JSON object's fields.
@@ -254,13 +261,28 @@ def io_signature(height: int, width: int, n_classes: int) -> dict[str, tuple[str
     }
 
 
+_SHA_SEEN: dict[tuple, str] = {}
+
+
 def sha256_file(path: str | Path) -> str:
-    """Hex sha256 of a file: the ``checkpoint_sha256`` metadata, and the key of engine caches."""
-    digest = hashlib.sha256()
-    with Path(path).open("rb") as f:
+    """Hex sha256 of a file: the ``checkpoint_sha256`` metadata, and the key of engine caches.
+
+    Within one process a file hashed before is not read again while its device, inode, size
+    and modification time are those it had (a load of the published network hashes its
+    420 MB twice: the backend choice's record and OpenVINO's verified compile)."""
+    p = Path(path)
+    with p.open("rb") as f:
+        st = os.fstat(f.fileno())
+        key = (str(p.resolve()), st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
+        if key in _SHA_SEEN:
+            return _SHA_SEEN[key]
+        digest = hashlib.sha256()
         for chunk in iter(lambda: f.read(1 << 20), b""):
             digest.update(chunk)
-    return digest.hexdigest()
+    if len(_SHA_SEEN) > 64:
+        _SHA_SEEN.clear()
+    _SHA_SEEN[key] = digest.hexdigest()
+    return _SHA_SEEN[key]
 
 
 def parse_class_file(path: str | Path) -> tuple[TerrainClass, ...]:
@@ -342,6 +364,11 @@ class ModelInfo:
     #: gate (an INT8 graph runs each engine's own integer kernels): the runtime does not run
     #: it on them.
     refused_engines: tuple[str, ...] = ()
+    #: The frames the export recorded beside the model, on which ``device="auto"`` judges
+    #: reduced precisions and other engines (:mod:`omniunet_edge.recorded`): ``file`` (a name
+    #: in the model's folder), its ``sha256``, the number of ``frames`` and their ``source``;
+    #: None where the export recorded none.
+    evidence: Mapping[str, object] | None = None
     #: The confidence fit (``omniunet-eval --fit-confidence``); None where the model has none
     #: (its confidence is then the graph's raw max-softmax).
     confidence_fit: ConfidenceFit | None = None
@@ -372,6 +399,8 @@ class ModelInfo:
             meta[KEY_OPSET] = str(self.opset)
         if self.refused_engines:
             meta[KEY_REFUSED_ENGINES] = json.dumps(list(self.refused_engines))
+        if self.evidence is not None:
+            meta[KEY_EVIDENCE] = json.dumps(dict(self.evidence))
         if self.confidence_fit is not None:
             meta[KEY_CONFIDENCE_FIT] = self.confidence_fit.to_json()
         return meta
@@ -417,6 +446,7 @@ class ModelInfo:
                 precision=meta.get(KEY_PRECISION, "fp32"),
                 architecture=json.loads(meta[KEY_ARCHITECTURE]) if KEY_ARCHITECTURE in meta else None,
                 refused_engines=tuple(str(e) for e in json.loads(meta.get(KEY_REFUSED_ENGINES, "[]"))),
+                evidence=json.loads(meta[KEY_EVIDENCE]) if KEY_EVIDENCE in meta else None,
                 confidence_fit=ConfidenceFit.from_json(meta[KEY_CONFIDENCE_FIT]) if KEY_CONFIDENCE_FIT in meta else None,
             )
             if meta[KEY_UNTRAINED] not in ("true", "false"):
@@ -461,6 +491,33 @@ class ModelInfo:
         unknown = [e for e in self.refused_engines if e not in ENGINES]
         if unknown:
             raise ModelError(f"metadata {KEY_REFUSED_ENGINES} names unknown engines {quoted(unknown)}; known: {list(ENGINES)}")
+        if self.evidence is not None:
+            _check_evidence(self.evidence)
         if self.confidence_fit is not None:
             self.confidence_fit.validate(self.n_classes)
+
+
+def _check_evidence(ev: object) -> None:
+    """``omniunet.evidence``: exactly :data:`EVIDENCE_FIELDS`, a plain file name (no folder),
+    a hex sha256, 1..:data:`EVIDENCE_MAX_FRAMES` frames and a one-line source.
+
+    Raises:
+        ModelError: naming the field.
+    """
+    if not isinstance(ev, Mapping) or sorted(ev) != sorted(EVIDENCE_FIELDS):
+        raise ModelError(f"metadata {KEY_EVIDENCE} must be an object with exactly {', '.join(EVIDENCE_FIELDS)},"
+                         f" got {quoted(ev)}")
+    name = ev["file"]
+    if (not isinstance(name, str) or not name or name in (".", "..") or "/" in name or "\\" in name
+            or "\0" in name or len(name) > 255):
+        raise ModelError(f"metadata {KEY_EVIDENCE} file must be a file name in the model's folder, got {quoted(name)}")
+    sha = ev["sha256"]
+    if not isinstance(sha, str) or len(sha) != 64 or any(c not in "0123456789abcdef" for c in sha):
+        raise ModelError(f"metadata {KEY_EVIDENCE} sha256 must be 64 lowercase hex digits, got {quoted(sha)}")
+    n = ev["frames"]
+    if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= EVIDENCE_MAX_FRAMES:
+        raise ModelError(f"metadata {KEY_EVIDENCE} frames must be an integer 1..{EVIDENCE_MAX_FRAMES}, got {quoted(n)}")
+    src = ev["source"]
+    if not isinstance(src, str) or "\n" in src or len(src) > 1000:
+        raise ModelError(f"metadata {KEY_EVIDENCE} source must be one line of text, got {quoted(src)}")
 

@@ -224,6 +224,10 @@ class OpenVINOConfig:
     #: Inference precision (:data:`OPENVINO_PRECISIONS`); not f32 only on the OpenVINO
     #: backend (ONNX Runtime's provider runs FP32).
     precision: str = "f32"
+    #: With ``precision="f32"``, ``device="auto"`` also tries bf16 and f16 where the device
+    #: offers them and the export recorded frames to judge them on (:mod:`omniunet_edge.recorded`),
+    #: and takes one only where it agrees with FP32 there and is faster; False: f32 only.
+    reduced: bool = True
 
 
 def openvino_options(cfg: OpenVINOConfig, threads: int) -> dict[str, str]:

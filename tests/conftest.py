@@ -116,6 +116,28 @@ PREBUILT = os.environ.get("OMNIUNET_TEST_MODELS")
 PREBUILT_FILES = {"small_onnx": "small.onnx", "tiny_720_onnx": "tiny720.onnx"}
 
 
+def write_frames(folder: str | Path, seeds, calibration=SMALL_CALIBRATION) -> Path:
+    """Registered frames of the varied synthetic scenes of ``seeds`` in the labelled BASEPROD
+    layout (``imgs/``, ``depths/``, ``thermals/``): what ``--int8-frames`` and
+    ``--evidence-frames`` read."""
+    import cv2
+
+    from omniunet_edge.registration import Registrar
+    from omniunet_edge.sample import synthetic_scene
+
+    folder = Path(folder)
+    reg = Registrar(calibration)
+    for d in ("imgs", "depths", "thermals"):
+        (folder / d).mkdir(parents=True, exist_ok=True)
+    for k, seed in enumerate(seeds):
+        s = synthetic_scene(calibration, seed=seed, vary=True)
+        depth = s.depth.astype(np.float64)
+        cv2.imwrite(str(folder / "imgs" / f"{k}.png"), np.ascontiguousarray(reg.crop(s.rgb))[..., ::-1])
+        np.savetxt(folder / "depths" / f"{k}d.csv", reg.crop(depth), delimiter=",", fmt="%.2f")
+        np.savetxt(folder / "thermals" / f"{k}t.csv", reg.register(s.thermal, depth), delimiter=",", fmt="%.2f")
+    return folder
+
+
 def _export_small(state_dict, out: Path) -> Path:
     from omniunet_export.exporter import export_onnx
 

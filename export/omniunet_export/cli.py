@@ -88,6 +88,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="int8: static QDQ calibrated on frames; fp16: for CUDA/TensorRT (default %(default)s)")
     p.add_argument("--int8-frames", type=Path, metavar="DIR",
                    help="labelled frames (BASEPROD layout) to calibrate INT8 and measure agreement on (default: synthetic scenes)")
+    p.add_argument("--evidence-frames", type=Path, metavar="DIR",
+                   help="labelled frames (BASEPROD layout) to record beside the model: device='auto' judges bf16, f16"
+                        " and other engines on them at load (default: the --int8-frames; none: the runtime stays f32)")
     p.add_argument("--calibration", dest="int8_frames", type=Path, metavar="DIR", action=_DeprecatedAlias,
                    replacement="--int8-frames",
                    help="deprecated alias of --int8-frames, removed in the next release")
@@ -158,6 +161,7 @@ def main(argv: list[str] | None = None) -> int:
             int8_max_reverted=args.int8_max_reverted,
             int8_budget_s=args.int8_budget_s,
             keep_fp32=args.keep_fp32,
+            evidence_frames=args.evidence_frames,
         )
     except OmniUnetError as exc:
         print(f"omniunet-export: {exc}", file=sys.stderr)

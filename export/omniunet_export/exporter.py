@@ -226,6 +226,7 @@ def export_onnx(
     int8_max_reverted: int | None = None,
     int8_budget_s: float | None = None,
     keep_fp32: str | Path | None = None,
+    evidence_frames: str | Path | None = None,
 ) -> Path:
     """Export an OmniUnet checkpoint to one self-contained, verified ONNX file.
 
@@ -271,6 +272,12 @@ def export_onnx(
             reference ``omniunet-check --reference`` needs), as soon as it is verified: kept
             even where the lowered graph is then refused. Checked like ``out_path``, and must
             be another file.
+        evidence_frames: folder of frames (the labelled BASEPROD layout; ``int8_frames`` where
+            not given) to record beside the model (:mod:`omniunet_edge.recorded`: up to four
+            network inputs and the verified FP32 graph's labels on them, named in the
+            metadata), on which ``device="auto"`` judges reduced precisions and other engines
+            at load. Checked as ``int8_frames`` is, before any work. Without it (and without
+            ``int8_frames``) nothing is recorded, and the runtime stays at f32.
 
     Raises:
         CheckpointError: the checkpoint cannot be loaded.
@@ -316,6 +323,12 @@ def export_onnx(
         from .precision import refuse_empty_evidence
 
         refuse_empty_evidence(int8_frames, evidence, cfg.modalities)
+    record_dir = evidence_frames if evidence_frames is not None else int8_frames
+    if evidence_frames is not None:
+        from .precision import check_int8_frames, refuse_empty_evidence
+
+        _, ev = check_int8_frames(Path(evidence_frames), height, width, what="evidence frames")
+        refuse_empty_evidence(evidence_frames, ev, cfg.modalities, what="evidence frames")
     info = ModelInfo(
         contract_version=contract.CONTRACT_VERSION,
         height=height,
@@ -353,6 +366,10 @@ def export_onnx(
                 log.info("verify: %s", line)
             if not report.passed:
                 raise ExportError("ONNX Runtime disagrees with PyTorch:\n  " + "\n  ".join(report.lines()))
+        recorded = None
+        if record_dir is not None:
+            recorded, info = _record(tmp, out, info, Path(record_dir), height, width,
+                                     "evidence frames" if evidence_frames is not None else "int8 frames")
         if keep_fp32 is not None:
             _keep_copy(tmp, Path(keep_fp32))
         if precision != "fp32":
@@ -360,9 +377,42 @@ def export_onnx(
             _lower(tmp, info, precision, height, width, int8_frames, int8_symmetric, min_agreement,
                    int8_search, int8_max_reverted, int8_budget_s)
         os.replace(tmp, out)
+        if recorded is not None:
+            from omniunet_edge import recorded as recorded_frames
+
+            log.info("recorded %d frames beside the model: %s", info.evidence["frames"],
+                     recorded_frames.write(out, recorded))
     finally:
         tmp.unlink(missing_ok=True)
     return out
+
+
+def _record(tmp: Path, out: Path, info: ModelInfo, directory: Path, height: int, width: int,
+            what: str) -> tuple[bytes, ModelInfo]:
+    """The recorded frames of ``directory`` for the verified FP32 graph at ``tmp`` (to be
+    written beside ``out``): their bytes, and ``info`` with the ``evidence`` that names them,
+    stamped into ``tmp``. The held-out frames of the INT8 gate (the folder's last quarter)
+    come first."""
+    from dataclasses import replace
+
+    from omniunet_edge import recorded
+
+    from .measure import feeds, session
+    from .precision import frame_source, labelled_frames
+
+    frames = labelled_frames(frame_source(tmp, height, width), directory, what=what)
+    n_held = max(1, len(frames) // 4)
+    sess = session(tmp)
+    data, ev = recorded.encode(out, frames[-n_held:] + frames[:-n_held],
+                               lambda img, mod: sess.run([contract.OUTPUT_LABELS], feeds((img, mod)))[0],
+                               f"{what} {directory}")
+    del sess
+    info = replace(info, evidence=ev)
+    proto = onnx.load(str(tmp))
+    del proto.metadata_props[:]
+    onnx.helper.set_model_props(proto, info.to_metadata())
+    onnx.save(proto, str(tmp), save_as_external_data=False)
+    return data, info
 
 
 def _keep_copy(src: Path, dst: Path) -> None:

@@ -128,7 +128,7 @@ def _checked_files(ds, i: str, size: tuple[int, int]):
     return rgb, depth, thermal
 
 
-def check_int8_frames(directory: Path, height: int, width: int) -> tuple[int, FrameEvidence]:
+def check_int8_frames(directory: Path, height: int, width: int, what: str = "int8 frames") -> tuple[int, FrameEvidence]:
     """Check a folder of labelled frames (BASEPROD layout, the export's ``int8_frames``)
     before any export work: it exists, every frame's files are readable and of the model's
     ``height`` x ``width``, and it holds at least :data:`MIN_INT8_FRAMES`. Every file is read
@@ -149,14 +149,15 @@ def check_int8_frames(directory: Path, height: int, width: int) -> tuple[int, Fr
         for i in ids:
             seen.append(thinned(*_checked_files(ds, i, (height, width))))
     except InputError as exc:
-        raise ExportError(f"int8 frames: {exc}") from None
+        raise ExportError(f"{what}: {exc}") from None
     if len(ids) < MIN_INT8_FRAMES:
-        raise ExportError(f"int8 frames: {directory}: need at least {MIN_INT8_FRAMES} frames (calibration and"
+        raise ExportError(f"{what}: {directory}: need at least {MIN_INT8_FRAMES} frames (calibration and"
                           f" held-out), found {len(ids)}")
     return len(ids), frame_evidence(seen)
 
 
-def refuse_empty_evidence(directory: Path | str, evidence: FrameEvidence, modalities: Sequence[str]) -> None:
+def refuse_empty_evidence(directory: Path | str, evidence: FrameEvidence, modalities: Sequence[str],
+                          what: str = "int8 frames") -> None:
     """The gate's frames must carry information for the sensors the model reads
     (:meth:`FrameEvidence.refusal`): agreement on identical or blank frames, or on a sensor
     that never varied, is no evidence.
@@ -166,12 +167,14 @@ def refuse_empty_evidence(directory: Path | str, evidence: FrameEvidence, modali
     """
     why = evidence.refusal(modalities)
     if why:
-        raise ExportError(f"int8 frames: {directory}: {why}; give frames of real, varied scenes with every sensor"
-                          f" the model reads ({', '.join(modalities)}), or no --int8-frames for the built-in scenes")
-    log.info("int8 frames: %s: %s", directory, evidence.summary())
+        flag = "--" + what.replace(" ", "-")
+        raise ExportError(f"{what}: {directory}: {why}; give frames of real, varied scenes with every sensor"
+                          f" the model reads ({', '.join(modalities)}), or no {flag}"
+                          + (" for the built-in scenes" if what == "int8 frames" else ""))
+    log.info("%s: %s: %s", what, directory, evidence.summary())
 
 
-def labelled_frames(seg, directory: Path, limit: int | None = None) -> list[Frame]:
+def labelled_frames(seg, directory: Path, limit: int | None = None, what: str = "int8 frames") -> list[Frame]:
     """Network inputs from a folder in the labelled BASEPROD layout (registered frames)."""
     from omniunet_edge.errors import InputError
     from omniunet_edge.frames import LabelledSet
@@ -187,7 +190,7 @@ def labelled_frames(seg, directory: Path, limit: int | None = None) -> list[Fram
                 raise InputError(f"frame {i} ({ds.rgb(i)}): {exc}") from None
             frames.append((norm.image, norm.modalities))
     except InputError as exc:
-        raise ExportError(f"int8 frames: {exc}") from None
+        raise ExportError(f"{what}: {exc}") from None
     return frames
 
 

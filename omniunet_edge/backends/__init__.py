@@ -19,7 +19,7 @@ import logging
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..checks import check_choice
+from ..checks import check_choice, check_instance
 from ..providers import GPU_PROVIDERS, CUDAConfig, OpenVINOConfig, TensorRTConfig
 from .base import NOT_INSTALLED, OWN_PROCESS_FLUSH_DENORMALS, Backend, import_problem
 from .openvino import OPENVINO_EXTRA
@@ -80,18 +80,31 @@ def open_backend(model_path: str | Path, device: str = "auto", backend: str = "a
     if backend == "openvino":
         return BACKENDS["openvino"].load()(model_path, device, threads=threads, openvino=openvino,
                                            flush_denormals=flush_denormals)
-    ort = OnnxRuntimeBackend(model_path, device, threads=threads, tensorrt=tensorrt, cuda=cuda,
-                             openvino=openvino, flush_denormals=flush_denormals)
-    if backend == "onnxruntime" or device != "auto" or ort.providers_requested[0] in GPU_PROVIDERS:
-        return ort  # TensorRT and CUDA stay on ONNX Runtime
+    from . import onnxrt
+
+    check_instance("tensorrt", tensorrt, TensorRTConfig)  # checked here too: a recorded choice may never make ORT's
+    check_instance("cuda", cuda, CUDAConfig)
+
+    def make_ort() -> OnnxRuntimeBackend:
+        return OnnxRuntimeBackend(model_path, device, threads=threads, tensorrt=tensorrt, cuda=cuda,
+                                  openvino=openvino, flush_denormals=flush_denormals)
+
+    if backend == "onnxruntime" or device != "auto":
+        return make_ort()
+    if onnxrt.resolve_providers(device, onnxrt.available_providers())[0] in GPU_PROVIDERS:
+        return make_ort()  # TensorRT and CUDA stay on ONNX Runtime
     problem = BACKENDS["openvino"].import_problem()
     if problem is not None:
         if problem != NOT_INSTALLED:
             _say_once(f"OpenVINO is installed but cannot be imported here ({problem}); device auto runs ONNX Runtime")
-        return ort
+        return make_ort()
+    from .base import checked_path, refuse_foreign
     from .choice import choose
 
-    return choose(ort, threads=threads, openvino=openvino or OpenVINOConfig(), flush_denormals=flush_denormals)
+    path = checked_path(model_path)
+    refuse_foreign(path)  # a foreign or damaged file is refused before anything is hashed or compiled
+    return choose(path, make_ort, threads=threads, openvino=openvino or OpenVINOConfig(),
+                  flush_denormals=flush_denormals)
 
 
 _SAID: set[str] = set()

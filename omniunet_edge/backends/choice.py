@@ -21,22 +21,23 @@ measurement (the slow first load of a model on a host) is announced at WARNING b
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import math
-import platform
 import statistics
 import time
 from datetime import datetime, timezone
+from dataclasses import replace
 from pathlib import Path
 
 from ..cache import openvino_dir
 from ..contract import sha256_file
 from ..errors import ModelError, ProviderError, one_line, quoted
 from ..files import FileRefused, read_regular, write_atomic
-from ..providers import CPU, OpenVINOConfig, physical_cores
+from ..providers import CPU, OPENVINO_PRECISIONS, OpenVINOConfig, physical_cores
 from .base import Backend, seeded_feeds
+from .hostkey import host_key
+from .hostkey import host_identity as _host_identity
 
 log = logging.getLogger(__name__)
 
@@ -49,35 +50,19 @@ MEASURE_TIME_EXAMPLE = ("about a minute and a half for the published network at 
                         " several minutes on a busy host")
 #: The engines a record may have chosen.
 BACKEND_NAMES = ("onnxruntime", "openvino")
+#: What a record's figures may be of: ONNX Runtime, and OpenVINO at each precision.
+CANDIDATE_NAMES = ("onnxruntime", "openvino", "openvino-bf16", "openvino-f16")
 #: A record is a few KB (its host, figures and reason); a larger file is no record.
 RECORD_MAX_BYTES = 64 * 1024
 #: The longest reason a record may give (a one-line refusal, with room to spare).
 REASON_MAX_CHARS = 2000
-#: CPU flags the engines' kernels depend on (/proc/cpuinfo names).
-HOST_FLAGS = ("avx2", "avx512f", "avx512_vnni", "avx512_bf16", "amx_tile", "amx_bf16", "amx_int8")
 
 
 def host_identity(threads: int, precision: str, root: Path = Path("/")) -> dict:
-    """What a measured choice depends on, beside the model: CPU, flags, threads, versions."""
-    import onnxruntime as ort
-
+    """:func:`.hostkey.host_identity` with the installed OpenVINO's version."""
     from .openvino import openvino_version
 
-    try:
-        cpuinfo = (root / "proc/cpuinfo").read_text(errors="replace")
-    except OSError:
-        cpuinfo = ""
-    lines = cpuinfo.splitlines()
-    names = [ln.split(":", 1)[1].strip() for ln in lines if ln.lower().startswith("model name")]
-    flags = next((set(ln.split(":", 1)[1].split()) for ln in lines if ln.startswith("flags")), set())
-    return {"cpu": names[0] if names else platform.processor() or platform.machine(),
-            "machine": platform.machine(), "flags": [f for f in HOST_FLAGS if f in flags],
-            "threads": threads, "onnxruntime": ort.__version__, "openvino": openvino_version(),
-            "openvino_precision": precision}
-
-
-def host_key(host: dict) -> str:
-    return hashlib.sha256(json.dumps(host, sort_keys=True).encode()).hexdigest()[:12]
+    return _host_identity(threads, precision, root, openvino=openvino_version())
 
 
 def record_path(model_sha256: str, host: dict, cfg: OpenVINOConfig) -> Path:
@@ -142,8 +127,11 @@ def _record_problem(rec: object, sha: str, host: dict) -> str | None:
     figures = rec.get("figures")
     if figures is None:
         return None if rec["chosen"] == "onnxruntime" else "has no figures for its choice of openvino"
-    if not isinstance(figures, dict) or sorted(figures) != sorted(BACKEND_NAMES):
+    if (not isinstance(figures, dict) or "onnxruntime" not in figures or len(figures) < 2
+            or not all(n in CANDIDATE_NAMES for n in figures)):
         return f"has figures {quoted(figures)}, not one entry per engine"
+    if rec.get("precision", "f32") not in (None, *OPENVINO_PRECISIONS):
+        return f"has precision {quoted(rec.get('precision'))}, not one of {', '.join(OPENVINO_PRECISIONS)}"
     for name, f in figures.items():
         runs = f.get("runs_ms") if isinstance(f, dict) else None
         if (not isinstance(runs, list) or not runs
@@ -164,53 +152,122 @@ def _write(path: Path, rec: dict) -> None:
         log.warning("cannot record the backend choice in %s: %s", path, getattr(exc, "reason", exc))
 
 
-def choose(ort: Backend, *, threads: int | None, openvino: OpenVINOConfig, flush_denormals: bool) -> Backend:
-    """ONNX Runtime's backend ``ort`` or an OpenVINO backend of the same file, whichever
-    the record (or a measurement) says is faster here; the other is dropped."""
+def candidates(ov_cls, path: Path, recorded, why: str, cfg: OpenVINOConfig, qdq: bool) -> tuple[list[str], str]:
+    """The OpenVINO precisions ``device="auto"`` tries on ``path``, and what it says of the
+    reduced ones: f32 always (the hint asked for where not f32); bf16 and f16 as well where
+    the export recorded frames to judge them on (``recorded``), the device offers them and
+    ``cfg.reduced`` allows it. An INT8 graph runs OpenVINO's integer kernels at f32's hint."""
+    if cfg.precision != "f32":
+        return [cfg.precision], "the precision asked for"
+    if qdq:
+        return ["f32"], "an INT8 graph: OpenVINO's integer kernels (judged on the recorded frames)" if recorded else why
+    if not cfg.reduced:
+        return ["f32"], "reduced precisions not tried (OpenVINOConfig.reduced=False)"
+    if recorded is None:
+        return ["f32"], f"staying at f32: {why}"
+    offered = [p for p in OPENVINO_PRECISIONS if p != "f32" and offers(cfg.device_type, p)]
+    return ["f32", *offered], (f"bf16/f16 judged on {recorded.describe()}" if offered
+                               else f"the {cfg.device_type} device here offers no reduced precision")
+
+
+def offers(device: str, precision: str) -> bool:
+    """Whether OpenVINO's ``device`` here offers ``precision`` (its OPTIMIZATION_CAPABILITIES)."""
+    from .openvino import _CAPABILITY, core
+
+    try:
+        return _CAPABILITY[precision] in [str(c) for c in core().get_property(device, "OPTIMIZATION_CAPABILITIES")]
+    except Exception:  # OpenVINO's own exception types: no such device
+        return False
+
+
+def _name(precision: str) -> str:
+    return "openvino" if precision == "f32" else f"openvino-{precision}"
+
+
+def choose(model_path: Path, make_ort, *, threads: int | None, openvino: OpenVINOConfig,
+           flush_denormals: bool) -> Backend:
+    """ONNX Runtime's backend (``make_ort()``) or an OpenVINO backend of the same file at the
+    precision the record (or a measurement) says is fastest here among those that pass
+    their gates; the others are dropped. A record that chose OpenVINO loads OpenVINO alone
+    (its verified compile: no ONNX Runtime session, no gate run again)."""
+    from .. import recorded as recorded_frames
     from .openvino import OpenVINOBackend
 
     threads = threads or physical_cores()
-    sha = sha256_file(ort.path)
+    model_path = Path(model_path)
+    sha = sha256_file(model_path)
     host = host_identity(threads, openvino.precision)
     path = record_path(sha, host, openvino)
     rec = _read(path, sha, host)
-    reference = ort if ort.providers[0] == CPU else None
     if rec is not None and rec["chosen"] == "onnxruntime":
-        return _chosen(ort, rec, "record", path)
-    if rec is None:
-        log.warning("device auto: measuring ONNX Runtime and OpenVINO on %s once for this host (compiles it for"
-                    " OpenVINO, checks OpenVINO's outputs against ONNX Runtime's, then times %d runs on each:"
-                    " seconds for a small graph, %s); the choice is recorded under %s for later loads",
-                    ort.path.name, 1 + CHOICE_RUNS, MEASURE_TIME_EXAMPLE, path.parent)
-    try:
-        ov = OpenVINOBackend(ort.path, "auto", threads=threads, openvino=openvino,
-                             flush_denormals=flush_denormals, reference=reference)
-    except (ProviderError, ModelError) as exc:
-        log.warning("device auto: keeping ONNX Runtime for %s: %s", ort.path.name, exc)
-        rec = {"sha256": sha, "host": host, "chosen": "onnxruntime", "figures": None,
-               "reason": f"OpenVINO refused: {exc}", "created": _now()}
+        return _chosen(make_ort(), rec, "record", path)
+    if rec is not None:
+        try:
+            ov = OpenVINOBackend(model_path, "auto", threads=threads, flush_denormals=flush_denormals,
+                                 openvino=replace(openvino, precision=rec.get("precision", "f32")))
+        except (ProviderError, ModelError) as exc:
+            log.warning("device auto: the recorded choice %s of %s no longer loads (%s); measuring again",
+                        _name(rec.get("precision", "f32")), model_path.name, exc)
+        else:
+            return _chosen(ov, rec, "record", path)
+    log.warning("device auto: measuring ONNX Runtime and OpenVINO on %s once for this host (compiles it for"
+                " OpenVINO, checks OpenVINO's outputs, then times %d runs on each: seconds for a small graph, %s);"
+                " the choice is recorded under %s for later loads",
+                model_path.name, 1 + CHOICE_RUNS, MEASURE_TIME_EXAMPLE, path.parent)
+    ort = make_ort()
+    reference = ort if ort.providers[0] == CPU else None
+    recorded, why = recorded_frames.load(model_path, ort.info)
+    if recorded is None and ort.info.evidence is not None:
+        log.warning("device auto: %s: %s; reduced precisions are not tried", model_path.name, why)
+    precisions, reduced_note = candidates(OpenVINOBackend, model_path, recorded, why, openvino,
+                                          getattr(ort, "qdq", False))
+    tried: dict[str, Backend] = {}
+    refused: dict[str, str] = {}
+    for p in precisions:
+        try:
+            tried[_name(p)] = OpenVINOBackend(model_path, "auto", threads=threads, flush_denormals=flush_denormals,
+                                              openvino=replace(openvino, precision=p), reference=reference,
+                                              **({"recorded": recorded} if recorded is not None else {}))
+        except (ProviderError, ModelError) as exc:
+            refused[_name(p)] = one_line(str(exc))
+            log.warning("device auto: %s refused for %s: %s", _name(p), model_path.name, exc)
+    base = {"sha256": sha, "host": host, "reduced": reduced_note, "refused": refused,
+            "recorded_frames": None if recorded is None else recorded.describe(), "created": _now()}
+    if not tried:
+        rec = {**base, "chosen": "onnxruntime", "precision": None, "figures": None,
+               "reason": f"OpenVINO refused: {next(iter(refused.values()))}"}
         _write(path, rec)
         return _chosen(ort, rec, "measured", path)
-    if rec is not None:
-        return _chosen(ov, rec, "record", path)
-    times = measure({"onnxruntime": ort, "openvino": ov})
+    times = measure({"onnxruntime": ort, **tried})
     figures = {name: {"min_ms": min(t), "median_ms": statistics.median(t), "runs_ms": t} for name, t in times.items()}
-    ov_ms, ort_ms = figures["openvino"]["min_ms"], figures["onnxruntime"]["min_ms"]
-    chosen = "openvino" if ov_ms < OPENVINO_MARGIN * ort_ms else "onnxruntime"
-    if chosen == "openvino":
-        reason = f"openvino was faster: fastest run {ov_ms:.1f} ms against {ort_ms:.1f} ms of {len(times['openvino'])}"
-    elif ov_ms < ort_ms:
-        reason = (f"onnxruntime kept: openvino's fastest run {ov_ms:.1f} ms is within {100 * (1 - OPENVINO_MARGIN):g} %"
+    ort_ms = figures["onnxruntime"]["min_ms"]
+    best = min(tried, key=lambda n: figures[n]["min_ms"])
+    best_ms = figures[best]["min_ms"]
+    runs = len(times["onnxruntime"])
+    if best_ms < OPENVINO_MARGIN * ort_ms:
+        chosen = best
+        reason = f"{best} was faster: fastest run {best_ms:.1f} ms against {ort_ms:.1f} ms of {runs}"
+        if tried[best].precision != "f32" or tried[best].parity.gate == "recorded":
+            reason += f" ({tried[best].precision}: {tried[best].parity.figures()})"
+    elif best_ms < ort_ms:
+        chosen = "onnxruntime"
+        reason = (f"onnxruntime kept: {best}'s fastest run {best_ms:.1f} ms is within {100 * (1 - OPENVINO_MARGIN):g} %"
                   f" of {ort_ms:.1f} ms")
     else:
-        reason = f"onnxruntime was faster: fastest run {ort_ms:.1f} ms against {ov_ms:.1f} ms of {len(times['openvino'])}"
-    rec = {"sha256": sha, "host": host, "chosen": chosen, "figures": figures,
-           "providers": {"onnxruntime": ort.providers, "openvino": ov.providers},
-           "openvino_parity": ov.parity.to_dict(), "openvino_precision": ov.precision,
-           "reason": reason,
-           "created": _now()}
+        chosen = "onnxruntime"
+        reason = f"onnxruntime was faster: fastest run {ort_ms:.1f} ms against {best_ms:.1f} ms of {runs}"
+    winner = ort if chosen == "onnxruntime" else tried[chosen]
+    for name, b in tried.items():
+        if b is not winner:
+            b.free()
+    rec = {**base, "chosen": winner.name, "candidate": chosen,
+           "precision": None if chosen == "onnxruntime" else winner.precision, "figures": figures,
+           "providers": {"onnxruntime": ort.providers, **{n: b.providers for n, b in tried.items()}},
+           "openvino_parity": tried[_name(precisions[0])].parity.to_dict() if _name(precisions[0]) in tried else None,
+           "gates": {n: b.parity.to_dict() for n, b in tried.items()},
+           "openvino_precision": None if chosen == "onnxruntime" else winner.precision, "reason": reason}
     _write(path, rec)
-    return _chosen(ov if chosen == "openvino" else ort, rec, "measured", path)
+    return _chosen(winner, rec, "measured", path)
 
 
 def _chosen(backend: Backend, rec: dict, source: str, path: Path) -> Backend:

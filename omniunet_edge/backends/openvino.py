@@ -9,18 +9,32 @@ contract metadata, the device, and the compile properties:
 
 - ``INFERENCE_PRECISION_HINT=f32`` explicitly. OpenVINO's CPU default is bf16 on CPUs with
   AVX-512 BF16 or AMX, which changes labels; bf16 (or f16) runs only where asked for
-  (``OpenVINOConfig(precision="bf16")``), where the device offers it, and with its own gate:
-  label agreement with ONNX Runtime's CPU provider of at least
-  :data:`~.parity.REDUCED_MIN_AGREEMENT` (the FP16 export's). f32 must pass the contract's
-  parity rule (:func:`.parity.parity`), except on an INT8 (QDQ) graph, whose integer kernels
-  are OpenVINO's own: that one has the reduced precisions' gate. Either is checked before
-  use; a backend that fails is refused (``device="auto"`` then keeps ONNX Runtime). An INT8
-  graph does not compile at bf16 on OpenVINO 2026.5 ("No suitable implementations", measured
-  on the NNCF graph at 720x900): a typed refusal, and ``device="auto"`` asks for f32.
+  (``OpenVINOConfig(precision="bf16")``, or ``device="auto"``'s choice, :mod:`.choice`), where
+  the device offers it, and only where the export recorded frames to judge it on
+  (:mod:`omniunet_edge.recorded`): never on one seeded frame.
+- **The gate**, before use. Where the export recorded frames: OpenVINO's labels on them
+  against the FP32 graph's, at :func:`omniunet_edge.recorded.need_for`'s figure (f32: the
+  parity rule's 99.9 %; bf16/f16: the FP16 export's 99.5 %; an INT8 graph, whose integer
+  kernels are OpenVINO's own: the contract's INT8 99 %, the figure its export gate used). No
+  ONNX Runtime session is made. Where it recorded none: f32 by the contract's parity rule
+  against ONNX Runtime's CPU provider on a seeded frame (:func:`.parity.parity`; the
+  reference answers first and is freed before the compile, so the two are never in memory
+  together), and an INT8 graph's labels there at the reduced figure (the one check such a
+  file allows); a reduced precision is refused. A backend that fails is refused
+  (``device="auto"`` then keeps ONNX Runtime). An INT8 graph does not compile at bf16 on
+  OpenVINO 2026.5 ("No suitable implementations", measured on the NNCF graph at 720x900): a
+  typed refusal, and ``device="auto"`` asks for f32.
+- **The verified compile.** A passed gate is recorded beside the blobs it ran on
+  (:data:`VERIFIED` in the model's cache folder: the model's sha256, the host and engines,
+  the properties, the recorded frames and each blob's size and CRC-32); a later load whose
+  blobs are those loads them without running the gate again (what made the backend's load
+  four times the compile of a bare OpenVINO peer). A blob that differs (garbled on disk: it
+  still loads, with other logits) is dropped before the compile and the model compiled and
+  checked afresh.
 - ``PERFORMANCE_HINT=LATENCY`` and ``INFERENCE_NUM_THREADS`` (default the physical cores):
   one frame at a time, as the rover runs.
 - ``CACHE_DIR``: OpenVINO caches the compiled model under :func:`cache.openvino_dir`, one
-  folder per precision: a later load skips the compile. OpenVINO 2026.5 keys its blobs
+  folder per precision and model (``compiled-<precision>/<sha256[:16]>``): a later load skips the compile. OpenVINO 2026.5 keys its blobs
   without the precision hint: a bf16 compile that found the f32 blob of the same file loaded
   it and gave NaN logits (0.01 % of labels equal at 720x900; the gate refused it), so the
   precisions never share a folder. A model loaded from that cache that fails its signature or
@@ -34,12 +48,17 @@ contract metadata, the device, and the compile properties:
   length and a 1e308 translation passed the calibration's own checks). ONNX Runtime's flag
   does the same to the thread that creates a process's first flushing session; its backend
   keeps the caller's environment around that (:mod:`omniunet_edge.fpenv`).
+
+Long because the plan, the compile, the gate and the verified compile are one engine's
+load, each step guarding the next; split, each would need the others' state.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import os
+import zlib
 import shutil
 import tempfile
 import threading
@@ -52,18 +71,36 @@ from numpy.typing import NDArray
 
 from ..cache import openvino_dir
 from ..checks import MAX_THREADS, check_count, check_flag, check_instance
-from ..contract import ModelInfo
+from .. import recorded as recorded_frames
+from ..contract import ModelInfo, sha256_file
+from ..files import FileRefused, read_regular, write_atomic
 from ..engines import read_metadata
 from ..errors import ModelError, OmniUnetError, ProviderError, one_line
 from ..onnxfile import is_qdq
 from ..providers import OPENVINO_PRECISIONS, OpenVINOConfig, physical_cores
 from .base import NOT_INSTALLED, Backend, check_device, checked_path, import_problem, refuse_foreign
-from .parity import Parity, parity
+from .hostkey import host_identity
+from .parity import Parity, answered, parity
 
 log = logging.getLogger(__name__)
 
 #: OpenVINOConfig.precision -> the device's OPTIMIZATION_CAPABILITIES entry that offers it.
 _CAPABILITY = {"bf16": "BF16", "f16": "FP16"}
+
+#: The verified-compile record in a model's cache folder, and its largest size.
+VERIFIED = "verified.json"
+VERIFIED_MAX_BYTES = 64 * 1024
+
+
+def _blob_sum(path: Path) -> str:
+    """Size and CRC-32 of a cached blob: what tells a blob garbled on disk from the verified
+    one (a CRC, not a digest: the cache's writer could rewrite the record as well)."""
+    crc = 0
+    with path.open("rb") as f:
+        for chunk in iter(lambda: f.read(1 << 22), b""):
+            crc = zlib.crc32(chunk, crc)
+    return f"{path.stat().st_size}:{crc:08x}"
+
 
 #: What ``pip install`` gives this backend (the BACKENDS table's extras text).
 OPENVINO_EXTRA = "pip install '.[openvino]' in the omniunet-edge checkout (the openvino package)"
@@ -103,8 +140,8 @@ def openvino_plan(path: Path, cfg: OpenVINOConfig, *, threads: int | None = None
     ModelInfo.from_metadata(metadata)  # a foreign file is refused before any compile
     props = {"PERFORMANCE_HINT": "LATENCY", "INFERENCE_NUM_THREADS": str(threads or physical_cores()),
              "INFERENCE_PRECISION_HINT": cfg.precision}
-    if cfg.model_cache:
-        props["CACHE_DIR"] = str((cfg.cache_dir or openvino_dir()) / f"compiled-{cfg.precision}")
+    if cfg.model_cache:  # one folder per precision and model: the verified compile's blobs are this model's only
+        props["CACHE_DIR"] = str((cfg.cache_dir or openvino_dir()) / f"compiled-{cfg.precision}" / sha256_file(path)[:16])
     # flush_denormals is not passed on: see the module docstring (it would flip the caller's
     # own thread to FTZ/DAZ).
     return OpenVINOPlan(path, cfg.device_type, props, cfg.precision, dict(metadata))
@@ -215,7 +252,7 @@ class OpenVINOBackend(Backend):
 
     def __init__(self, model_path: str | Path, device: str = "auto", *, threads: int | None = None,
                  openvino: OpenVINOConfig | None = None, flush_denormals: bool = False,
-                 reference: Backend | None = None) -> None:
+                 reference: Backend | None = None, recorded: recorded_frames.Recorded | None = None) -> None:
         device = check_device(device)
         threads = check_count("threads", threads, maximum=MAX_THREADS, optional=True)
         check_instance("openvino", openvino, OpenVINOConfig)
@@ -235,6 +272,14 @@ class OpenVINOBackend(Backend):
                                   flush_denormals=self.flush_denormals)
         self.info = ModelInfo.from_metadata(self.plan.metadata)
         self._check_engine_allowed("openvino")  # before the compile
+        self.qdq = is_qdq(self.path)
+        #: The frames the export recorded (the gate's evidence), or None and why not.
+        self.recorded, self.recorded_why = ((recorded, "") if recorded is not None
+                                            else recorded_frames.load(self.path, self.info))
+        if self.plan.precision != "f32" and not self.qdq and self.recorded is None:
+            raise ProviderError(f"backend 'openvino' ({self.plan.precision}) refused: a reduced precision is judged"
+                                f" on frames that carry information, never on one seeded frame, and"
+                                f" {self.recorded_why}; use precision='f32'")
         self._lock = threading.Lock()
         #: The gate's figures against ONNX Runtime's CPU provider.
         self.parity: Parity = self._compile_checked(reference)
@@ -284,9 +329,13 @@ class OpenVINOBackend(Backend):
 
     def _compile(self, plan: OpenVINOPlan, reference: Backend | None) -> Parity:
         """Compile (or load from OpenVINO's cache) ``plan``, check the signature and the
-        parity gate; ``_from_cache`` says whether the model came from the cache (None where
-        the compile itself failed)."""
+        gate; ``_from_cache`` says whether the model came from the cache (None where the
+        compile itself failed). A compile loaded from the blobs a passed gate verified
+        (:meth:`_verified`) is not checked again; the seeded reference, where the gate needs
+        one, answers before the compile and is freed (:func:`.parity.answered`)."""
         self._from_cache = None
+        verified = self._verified(plan)
+        answers = None if verified is not None or self.recorded is not None else self._answers(reference)
         self._compiled, self.compile_s = compile_model(plan)
         self._from_cache = loaded_from_cache(self._compiled)
         self._check_signature()
@@ -297,9 +346,19 @@ class OpenVINOBackend(Backend):
         log.info("OpenVINO %s %s %s in %.1f s (%s, %s threads)", plan.device,
                  "loaded the cached compile of" if self._from_cache else "compiled", self.path.name,
                  self.compile_s, self.precision, plan.properties["INFERENCE_NUM_THREADS"])
-        return self._check_parity(reference)
+        if verified is not None and self._from_cache:
+            log.info("OpenVINO %s: the compile its gate verified (%s), loaded from %s", self.path.name,
+                     verified.figures(), plan.cache_dir)
+            return verified
+        if answers is None and self.recorded is None:  # the verified blobs were not there after all
+            answers = self._answers(reference)
+        result = self._check_parity(answers)
+        self._write_verified(plan, result)
+        return result
 
-    def _check_parity(self, reference: Backend | None) -> Parity:
+    def _answers(self, reference: Backend | None) -> list[dict]:
+        """The seeded reference's outputs (:func:`.parity.answered`): ``reference``'s, or those
+        of an ONNX Runtime CPU session of the file made for it and freed at once."""
         from .onnxrt import OnnxRuntimeBackend
 
         try:
@@ -307,17 +366,98 @@ class OpenVINOBackend(Backend):
             # Runtime's flag sets FTZ/DAZ on the thread that creates the session (the caller's).
             ref = reference or OnnxRuntimeBackend(self.path, "cpu", threads=int(self.plan.properties[
                 "INFERENCE_NUM_THREADS"]), flush_denormals=False)
-            qdq = ref.qdq if isinstance(ref, OnnxRuntimeBackend) else is_qdq(self.path)
-            result = parity(self, ref, reduced=self.plan.precision != "f32" or qdq)
+            return answered(ref)
+        except (OmniUnetError, OSError, ValueError) as exc:
+            raise ModelError(one_line(f"model {self.path.name}: the OpenVINO parity run failed: {exc}")) from None
+
+    def _check_parity(self, answers: list[dict] | None) -> Parity:
+        """The gate: on the frames the export recorded, labels against the FP32 graph's
+        (:func:`omniunet_edge.recorded.judge`, at :func:`~omniunet_edge.recorded.need_for`'s
+        figure); where it recorded none, the seeded frame against ONNX Runtime CPU's
+        ``answers`` (:func:`.parity.parity`: f32 by the contract's parity rule; an INT8
+        graph's labels at the reduced figure, the only check such a file allows)."""
+        try:
+            if self.recorded is not None:
+                result = Parity.recorded(recorded_frames.judge(
+                    self, self.recorded, recorded_frames.need_for(self.plan.precision, self.qdq)))
+            else:
+                result = parity(self, answers, reduced=self.plan.precision != "f32" or self.qdq)
         except (OmniUnetError, OSError, ValueError) as exc:
             raise ModelError(one_line(f"model {self.path.name}: the OpenVINO parity run failed: {exc}")) from None
         if not result.passed:
+            against = ("the FP32 graph's on the frames its export recorded" if result.gate == "recorded"
+                       else "ONNX Runtime CPU's on a seeded frame")
             raise ProviderError(f"backend 'openvino' ({self.plan.precision}) refused: OpenVINO's results on"
-                                f" {self.path.name} differ from ONNX Runtime CPU's on a seeded frame"
+                                f" {self.path.name} differ from {against}"
                                 f" ({result.figures()}; it needs {result.rule()}); use backend='onnxruntime'")
-        log.info("OpenVINO (%s%s) agrees with ONNX Runtime CPU on %s: %s", self.precision,
-                 ", INT8 graph: labels gated" if qdq else "", self.path.name, result.figures())
+        log.info("OpenVINO (%s%s) agrees with %s on %s: %s", self.precision,
+                 ", INT8 graph: labels gated" if self.qdq else "",
+                 "FP32 on the recorded frames" if result.gate == "recorded" else "ONNX Runtime CPU",
+                 self.path.name, result.figures())
         return result
+
+    # -- the verified compile ------------------------------------------------------------------
+
+    def _verified_key(self, plan: OpenVINOPlan) -> dict:
+        """What a verified compile depends on: the model, the host and engines, the compile
+        properties and the recorded frames the gate ran on."""
+        ev = self.info.evidence
+        return {"sha256": sha256_file(self.path),
+                "host": host_identity(int(plan.properties["INFERENCE_NUM_THREADS"]), plan.precision,
+                                      openvino=openvino_version()),
+                "properties": {k: v for k, v in plan.properties.items() if k != "CACHE_DIR"},
+                "recorded": None if ev is None or self.recorded is None else ev["sha256"]}
+
+    def _verified(self, plan: OpenVINOPlan) -> Parity | None:
+        """The gate a compile in ``plan``'s cache folder passed, where its record
+        (:data:`VERIFIED`) is this model's, host's and settings', and every blob there is the
+        one it verified (size and CRC-32); else None. Blobs that differ from the verified
+        ones (garbled on disk) are dropped, with a warning, so the compile starts afresh."""
+        cache = plan.cache_dir
+        if cache is None:
+            return None
+        path = cache / VERIFIED
+        try:
+            rec = json.loads(read_regular(path, VERIFIED_MAX_BYTES))
+            blobs = rec["blobs"]
+            gate = Parity.from_dict(rec["gate"])
+            if {k: rec.get(k) for k in ("sha256", "host", "properties", "recorded")} != self._verified_key(plan):
+                return None
+            if not isinstance(blobs, dict) or not blobs:
+                return None
+        except FileRefused:
+            return None
+        except (ValueError, TypeError, KeyError, AttributeError, RecursionError) as exc:
+            log.warning("ignoring OpenVINO's verified-compile record %s: %s", path, one_line(f"{type(exc).__name__}: {exc}"))
+            return None
+        found = {b.name: b for b in cache.glob("*.blob")}
+        bad = sorted(n for n in set(found) | set(blobs) if n not in found or n not in blobs
+                     or _blob_sum(found[n]) != blobs[n])
+        if not bad:
+            return gate
+        log.warning("OpenVINO's compiled-model cache %s is not what the gate verified (%s differs): dropping its"
+                    " blobs and compiling %s again from the ONNX file", cache, ", ".join(bad), self.path.name)
+        for b in [*found.values(), path]:
+            try:
+                b.unlink()
+            except OSError as exc:
+                log.warning("cannot remove %s: %s", b, exc.strerror or exc)
+        return None
+
+    def _write_verified(self, plan: OpenVINOPlan, gate: Parity) -> None:
+        """Record that the blobs now in ``plan``'s cache folder passed ``gate`` (a later load
+        of them skips it); a cache that cannot be written costs the gate next time, nothing else."""
+        cache = plan.cache_dir
+        if cache is None or cache != self.plan.cache_dir:  # a fresh compile's own folder: moved after
+            return
+        blobs = {b.name: _blob_sum(b) for b in cache.glob("*.blob")}
+        if not blobs:
+            return
+        try:
+            write_atomic(cache / VERIFIED, json.dumps({**self._verified_key(plan), "gate": gate.to_dict(),
+                                                       "blobs": blobs}, indent=1) + "\n")
+        except (OSError, FileRefused) as exc:
+            log.warning("cannot record OpenVINO's verified compile in %s: %s", cache, getattr(exc, "reason", exc))
 
     def _signature(self) -> dict[str, tuple[str, tuple[int, ...]]]:
         out = {}
@@ -330,6 +470,11 @@ class OpenVINOBackend(Backend):
     @property
     def providers(self) -> list[str]:
         return [f"OpenVINO:{self.plan.device}"]
+
+    def free(self) -> None:
+        """Drop the compiled model now (a candidate ``device="auto"`` measured and did not take)."""
+        with self._lock:
+            self._compiled = self._request = None
 
     def _run_impl(self, feeds: dict[str, NDArray], outputs: Sequence[str]) -> list[NDArray]:
         ports = [self._ports[name] for name in outputs]

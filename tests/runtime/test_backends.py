@@ -46,6 +46,19 @@ def untrained_onnx(tmp_path_factory, small_config):
                        untrained=True, untrained_config=small_config, verify=False)
 
 
+@pytest.fixture(scope="module")
+def untrained_recorded(tmp_path_factory, small_config):
+    """``untrained_onnx``'s network exported with three recorded frames (``--evidence-frames``)."""
+    from omniunet_export.exporter import export_onnx
+
+    from tests.conftest import write_frames
+
+    root = tmp_path_factory.mktemp("recorded")
+    h, w = SMALL_SIZE
+    return export_onnx(None, root / "recorded.onnx", height=h, width=w, untrained=True, untrained_config=small_config,
+                       verify=False, evidence_frames=write_frames(root / "frames", (70, 71, 72)))
+
+
 @pytest.fixture
 def cache(tmp_path, monkeypatch):
     monkeypatch.setenv("OMNIUNET_CACHE", str(tmp_path / "cache"))
@@ -67,11 +80,13 @@ def test_openvino_plan_is_f32_latency_cached_without_openvino(small_onnx, cache,
     monkeypatch.setitem(sys.modules, "openvino", None)  # the plan is file work only
     plan = openvino_plan(small_onnx, OpenVINOConfig(), threads=3, flush_denormals=True)
     assert plan.properties == {"PERFORMANCE_HINT": "LATENCY", "INFERENCE_NUM_THREADS": "3",
-                               "INFERENCE_PRECISION_HINT": "f32", "CACHE_DIR": str(cache / "openvino" / "compiled-f32")}
-    assert plan.device == "CPU" and plan.cache_dir == cache / "openvino" / "compiled-f32"
+                               "INFERENCE_PRECISION_HINT": "f32",
+                                 "CACHE_DIR": str(cache / "openvino" / "compiled-f32" / sha256_file(small_onnx)[:16])}
+    # one folder per precision and model: the verified compile's blobs are this model's only
+    assert plan.device == "CPU" and plan.cache_dir == cache / "openvino" / "compiled-f32" / sha256_file(small_onnx)[:16]
     assert plan.metadata["omniunet.precision"] == "fp32"
     # OpenVINO's blob cache does not key on the precision hint: each precision has its own folder
-    assert openvino_plan(small_onnx, OpenVINOConfig(precision="bf16")).cache_dir == cache / "openvino" / "compiled-bf16"
+    assert openvino_plan(small_onnx, OpenVINOConfig(precision="bf16")).cache_dir.parent == cache / "openvino" / "compiled-bf16"
     off = openvino_plan(small_onnx, OpenVINOConfig(model_cache=False, precision="bf16"), threads=1)
     assert "CACHE_DIR" not in off.properties and "CPU_DENORMALS_OPTIMIZATION" not in off.properties
     assert off.properties["INFERENCE_PRECISION_HINT"] == "bf16"
@@ -230,26 +245,34 @@ def test_openvino_is_refused_where_it_disagrees(untrained_onnx, small_onnx, cach
 
 @needs_openvino
 @pytest.mark.parametrize("precision", ["bf16", "f16"])
-def test_a_reduced_precision_is_explicit_and_gated(untrained_onnx, cache, precision):
-    """bf16/f16 only where asked, on a device that offers it, and only within the agreement
-    gate; the default is f32 whatever OpenVINO's own default on this CPU."""
+def test_a_reduced_precision_is_explicit_and_gated(untrained_onnx, untrained_recorded, cache, precision):
+    """bf16/f16 only where asked, on a device that offers it, and judged only on frames the
+    export recorded (never one seeded frame): labels against the FP32 graph's there at the
+    FP16 export's 99.5 %; the default is f32 whatever OpenVINO's own default on this CPU."""
     import openvino as ov
 
+    with pytest.raises(ProviderError) as err:
+        OpenVINOBackend(untrained_onnx, openvino=OpenVINOConfig(precision=precision))
+    assert str(err.value) == (f"backend 'openvino' ({precision}) refused: a reduced precision is judged on frames that"
+                              " carry information, never on one seeded frame, and the export of untrained.onnx"
+                              " recorded no frames (export it with --evidence-frames DIR); use precision='f32'")
     caps = ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
-    _openvino_or_skip(untrained_onnx)  # the f32 blob in the cache first: it must not be loaded at bf16
-    cfg = OpenVINOConfig(precision=precision)
+    _openvino_or_skip(untrained_recorded)  # the f32 blob in the cache first: it must not be loaded at bf16
     try:
-        b = OpenVINOBackend(untrained_onnx, openvino=cfg)
+        b = OpenVINOBackend(untrained_recorded, openvino=OpenVINOConfig(precision=precision))
     except ProviderError as exc:
         msg = str(exc)
-        assert "max |dlogit| nan" not in msg  # what loading the f32 blob at bf16 gave
         if {"bf16": "BF16", "f16": "FP16"}[precision] not in caps:
             assert msg.startswith(f"OpenVINO precision {precision} refused: the CPU device here does not offer it")
         else:
-            assert msg.startswith(f"backend 'openvino' ({precision}) refused: OpenVINO's results on")
-            assert "it needs >= 99.5 % of labels equal (the gate of a reduced precision or of an INT8 graph)" in msg
+            assert msg.startswith(f"backend 'openvino' ({precision}) refused: OpenVINO's results on"
+                                  f" {untrained_recorded.name} differ from the FP32 graph's on the frames its export"
+                                  " recorded (")
+            assert msg.endswith("it needs >= 99.5 % of labels equal to the FP32 graph's on the frames the export"
+                                " recorded); use backend='onnxruntime'")
         return
-    assert b.parity.gate == "agreement" and b.parity.label_agreement >= REDUCED_MIN_AGREEMENT
+    assert b.parity.gate == "recorded" and b.parity.frames == 3 and b.parity.need == REDUCED_MIN_AGREEMENT
+    assert b.parity.passed and b.precision == precision
 
 
 @needs_openvino
@@ -422,7 +445,7 @@ def test_the_first_measurement_is_announced_once(untrained_onnx, cache, monkeypa
     Segmenter(untrained_onnx, device="auto")
     said = _warnings(caplog, "measuring ONNX Runtime and OpenVINO")
     assert said == [f"device auto: measuring ONNX Runtime and OpenVINO on {untrained_onnx.name} once for this host"
-                    " (compiles it for OpenVINO, checks OpenVINO's outputs against ONNX Runtime's, then times"
+                    " (compiles it for OpenVINO, checks OpenVINO's outputs, then times"
                     f" {1 + choice.CHOICE_RUNS} runs on each: seconds for a small graph,"
                     f" {choice.MEASURE_TIME_EXAMPLE}); the choice is recorded under {cache / 'openvino' / 'choices'}"
                     " for later loads"]
@@ -459,7 +482,7 @@ def _garble_cached_blob(model, cache) -> tuple[Path, bytes]:
     recompiles a blob it finds corrupt by itself: no case to test)."""
     from omniunet_edge.backends.openvino import compile_model
 
-    (blob,) = (cache / "openvino" / "compiled-f32").glob("*.blob")
+    (blob,) = (cache / "openvino" / "compiled-f32").glob("*/*.blob")
     data = bytearray(blob.read_bytes())
     start = int(len(data) * 0.9)
     data[start:start + 100_000] = bytes(b ^ 0xFF for b in data[start:start + 100_000])
@@ -474,38 +497,56 @@ def _garble_cached_blob(model, cache) -> tuple[Path, bytes]:
 
 @needs_openvino
 def test_a_garbled_cached_blob_is_dropped_and_compiled_again(untrained_onnx, cache, monkeypatch, caplog):
-    """A cached compile whose weights are garbled on disk loaded and failed parity on every
-    load (``auto`` then recorded ONNX Runtime for good): the cache is named as the suspect,
-    the model compiled once from the ONNX file, and that blob replaces the bad one; the
-    measured choice goes on, and the next load takes the good blob from the cache."""
+    """A cached compile whose weights are garbled on disk loads and gives other logits: the
+    blob is not the one the gate verified (its CRC differs), so it is dropped before the
+    compile, the model compiled once from the ONNX file and checked; the measured choice goes
+    on, and the next load takes the new blob from the cache without running the gate."""
     _openvino_or_skip(untrained_onnx)
     blob, garbled = _garble_cached_blob(untrained_onnx, cache)
     monkeypatch.setattr(choice, "measure", _faster_openvino)
     caplog.set_level("WARNING")
     b = open_backend(untrained_onnx, "auto")
-    suspect = _warnings(caplog, "is the suspect")
-    assert len(suspect) == 1 and suspect[0].startswith(
-        f"OpenVINO's compiled-model cache {blob.parent} is the suspect: the cached compile of untrained.onnx failed"
-        " (backend 'openvino' (f32) refused: OpenVINO's results on untrained.onnx differ")
-    assert suspect[0].endswith("dropping the cached blob and compiling untrained.onnx again from the ONNX file, once")
-    assert b.name == "openvino" and b.parity.passed and b.selection["chosen"] == "openvino"
-    assert blob.read_bytes() != garbled and list(blob.parent.iterdir()) == [blob]  # no fresh folder left
+    dropped = _warnings(caplog, "is not what the gate verified")
+    assert dropped == [f"OpenVINO's compiled-model cache {blob.parent} is not what the gate verified ({blob.name}"
+                       " differs): dropping its blobs and compiling untrained.onnx again from the ONNX file"]
+    assert b.name == "openvino" and b.parity.passed and b.selection["chosen"] == "openvino" and not b._from_cache
+    (fresh,) = blob.parent.glob("*.blob")
+    assert fresh.read_bytes() != garbled and sorted(p.name for p in blob.parent.iterdir()) == sorted(
+        [fresh.name, "verified.json"])
+    caplog.clear()
+    caplog.set_level("INFO")
     again = OpenVINOBackend(untrained_onnx)
     assert again._from_cache and again.parity.passed
+    assert any("the compile its gate verified" in r.getMessage() for r in caplog.records)
 
 
 @needs_openvino
 def test_a_refusal_after_the_fresh_compile_is_real(untrained_onnx, small_onnx, cache, caplog):
     """With a garbled blob in the cache and a model that fails parity anyway (a reference of
-    another network stands in), the fresh compile fails too: that refusal is raised, after
-    one recompile."""
+    another network stands in), the fresh compile fails too: that refusal is raised."""
     _openvino_or_skip(untrained_onnx)
     _garble_cached_blob(untrained_onnx, cache)
     caplog.set_level("WARNING")
     with pytest.raises(ProviderError) as err:
         OpenVINOBackend(untrained_onnx, reference=OnnxRuntimeBackend(small_onnx, "cpu"))
     assert str(err.value).startswith("backend 'openvino' (f32) refused: OpenVINO's results on untrained.onnx differ")
-    assert len(_warnings(caplog, "is the suspect")) == 1 and len(_warnings(caplog, "replaced the cached")) == 1
+    assert len(_warnings(caplog, "is not what the gate verified")) == 1
+
+
+@needs_openvino
+def test_a_blob_in_the_cache_without_a_verified_record_is_checked(untrained_onnx, cache, caplog):
+    """A blob whose verification record is gone (or damaged) is not trusted: the gate runs on
+    the cached compile, and the record is written again."""
+    _openvino_or_skip(untrained_onnx)
+    (record,) = (cache / "openvino" / "compiled-f32").glob("*/verified.json")
+    for damage in (None, b"{not json", b'{"blobs": {}}'):
+        if damage is None:
+            record.unlink()
+        else:
+            record.write_bytes(damage)
+        b = OpenVINOBackend(untrained_onnx)
+        assert b._from_cache and b.parity.gate == "parity" and b.parity.passed
+        assert json.loads(record.read_text())["gate"]["passed"] is True
 
 
 _BROKEN_OPENVINO = """
