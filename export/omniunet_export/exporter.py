@@ -37,6 +37,7 @@ from omniunet_edge.sample import rig_for
 
 from . import __version__
 from .checkpoint import load_checkpoint
+from .int8 import ENGINE_TARGET
 from .model import OmniUnet, OmniUnetConfig
 from .output_path import check_out_path
 from .reference import rule_input
@@ -367,8 +368,8 @@ def export_onnx(
             if not report.passed:
                 raise ExportError("ONNX Runtime disagrees with PyTorch:\n  " + "\n  ".join(report.lines()))
         recorded = None
-        if record_dir is not None:
-            recorded, info = _record(tmp, out, info, Path(record_dir), height, width,
+        if record_dir is not None or precision == "int8":
+            recorded, info = _record(tmp, out, info, None if record_dir is None else Path(record_dir), height, width,
                                      "evidence frames" if evidence_frames is not None else "int8 frames")
         if keep_fp32 is not None:
             _keep_copy(tmp, Path(keep_fp32))
@@ -387,25 +388,33 @@ def export_onnx(
     return out
 
 
-def _record(tmp: Path, out: Path, info: ModelInfo, directory: Path, height: int, width: int,
+def _record(tmp: Path, out: Path, info: ModelInfo, directory: Path | None, height: int, width: int,
             what: str) -> tuple[bytes, ModelInfo]:
     """The recorded frames of ``directory`` for the verified FP32 graph at ``tmp`` (to be
     written beside ``out``): their bytes, and ``info`` with the ``evidence`` that names them,
     stamped into ``tmp``. The held-out frames of the INT8 gate (the folder's last quarter)
-    come first."""
+    come first. Without a folder (an INT8 export on the built-in scenes), the gate's held-out
+    scenes: the runtime then judges an engine's INT8 kernels on the frames the export's gate
+    judged ONNX Runtime's on."""
     from dataclasses import replace
 
     from omniunet_edge import recorded
 
     from .measure import feeds, session
-    from .precision import frame_source, labelled_frames
+    from .precision import SYNTHETIC_HELD_OUT_SEEDS, frame_source, labelled_frames, synthetic_frames
 
-    frames = labelled_frames(frame_source(tmp, height, width), directory, what=what)
-    n_held = max(1, len(frames) // 4)
+    seg = frame_source(tmp, height, width)
+    if directory is None:
+        frames = synthetic_frames(seg, SYNTHETIC_HELD_OUT_SEEDS)
+        source = "the INT8 gate's held-out built-in scenes"
+    else:
+        frames = labelled_frames(seg, directory, what=what)
+        n_held = max(1, len(frames) // 4)
+        frames = frames[-n_held:] + frames[:-n_held]
+        source = f"{what} {directory}"
     sess = session(tmp)
-    data, ev = recorded.encode(out, frames[-n_held:] + frames[:-n_held],
-                               lambda img, mod: sess.run([contract.OUTPUT_LABELS], feeds((img, mod)))[0],
-                               f"{what} {directory}")
+    data, ev = recorded.encode(out, frames, lambda img, mod: sess.run([contract.OUTPUT_LABELS], feeds((img, mod)))[0],
+                               source)
     del sess
     info = replace(info, evidence=ev)
     proto = onnx.load(str(tmp))
@@ -449,9 +458,9 @@ def _lower(path: Path, info: ModelInfo, precision: str, height: int, width: int,
                      100 * agreement.mean, agreement.int8.kernels)
         refused = agreement.int8.refused_engines if agreement.int8 is not None else ()
         if refused:
-            log.warning("int8 graph agrees with FP32 on %.2f %% of labels on OpenVINO (below %.2f %%): the file says"
-                        " so and the runtime will not run it on OpenVINO", 100 * agreement.int8.openvino.mean,
-                        100 * agreement.int8.target)
+            log.warning("int8 graph agrees with FP32 on %.2f %% of labels on OpenVINO (below the contract's %.2f %%):"
+                        " the file says so and the runtime will not run it on OpenVINO", 100 * agreement.int8.openvino.mean,
+                        100 * ENGINE_TARGET)
         stamp_lowered(low, path, info, precision, refused_engines=refused)
     finally:
         low.unlink(missing_ok=True)

@@ -46,7 +46,7 @@ from pathlib import Path
 import numpy as np
 import onnx
 
-from omniunet_edge import memory
+from omniunet_edge import contract, memory
 from omniunet_edge.errors import ExportError
 
 from .int8_graph import (
@@ -69,6 +69,12 @@ MAX_REVERTED_FRACTION = 0.5
 #: verification, a whole export of the published architecture stays under about 10 minutes
 #: on 2 cores. The calibration and the first measurement of the fully quantised graph always run.
 DEFAULT_BUDGET_S = 360.0
+#: What an engine's INT8 kernels must reach against the FP32 labels for the runtime to run
+#: the graph on them: the contract's INT8 figure, whatever ``--min-agreement`` asked of the
+#: search on ONNX Runtime; the runtime judges an engine at load by the same figure on the
+#: frames the export recorded (:func:`omniunet_edge.recorded.need_for`). One rule, at export
+#: and at load.
+ENGINE_TARGET = contract.MIN_AGREEMENT["int8"]
 #: Held-out frames NNCF ranks each group of quantisers on (its ``ranking_subset_size``).
 RANKING_SUBSET_SIZE = 1
 #: The search logs its progress at most this often (seconds).
@@ -215,8 +221,8 @@ class Int8Report:
 
     @property
     def openvino_met(self) -> bool | None:
-        """Whether the graph meets the target on OpenVINO too (None: not measured there)."""
-        return None if self.openvino is None else self.openvino.mean >= self.target
+        """Whether the graph meets :data:`ENGINE_TARGET` on OpenVINO too (None: not measured there)."""
+        return None if self.openvino is None else self.openvino.mean >= ENGINE_TARGET
 
     @property
     def refused_engines(self) -> tuple[str, ...]:
@@ -277,7 +283,7 @@ class Int8Report:
             text += f"; fully quantised, agreement {100 * g.mean:.2f} %"
         if self.openvino is not None:
             text += (f"; on OpenVINO agreement {100 * self.openvino.mean:.2f} % (worst {100 * self.openvino.worst:.2f} %)"
-                     + ("" if self.openvino_met else ": BELOW the target, the runtime will not run it on OpenVINO"))
+                     + ("" if self.openvino_met else f": BELOW the contract's {100 * ENGINE_TARGET:g} %, the runtime will not run it on OpenVINO"))
         elif self.openvino_note:
             text += f"; OpenVINO not measured: {self.openvino_note}"
         if self.latency_ms:

@@ -94,6 +94,10 @@ def synthetic_frames(seg, seeds: Iterable[int]) -> list[Frame]:
     return frames
 
 
+#: The built-in scenes of the gate without ``--int8-frames``: calibration, and held out (these
+#: are the frames an INT8 export records for the runtime's engines to be judged on).
+SYNTHETIC_CALIBRATION_SEEDS = range(8)
+SYNTHETIC_HELD_OUT_SEEDS = range(100, 104)
 #: The INT8 gate needs at least this many labelled frames: calibration and held-out ones.
 MIN_INT8_FRAMES = 2
 
@@ -274,7 +278,7 @@ def gate_frames(fp32_path: Path, height: int, width: int,
                               f" held-out), found {len(frames)}")
         n_held = max(1, len(frames) // 4)
         return frames[:-n_held], frames[-n_held:]
-    return synthetic_frames(seg, range(8)), synthetic_frames(seg, range(100, 104))
+    return synthetic_frames(seg, SYNTHETIC_CALIBRATION_SEEDS), synthetic_frames(seg, SYNTHETIC_HELD_OUT_SEEDS)
 
 
 def lower_precision(fp32_path: Path, out_path: Path, precision: str, *, height: int, width: int,

@@ -268,8 +268,11 @@ class CheckReport:
                  f" {self.reference['path']} on CPU" + (" (the model itself)" if self.reference.get("same_file") else "")]
         auto = self.providers.get("auto_choice")
         if auto and auto.get("reason"):
-            lines.append(f"  device auto chose {auto.get('chosen')}: {auto['reason']}"
+            prec = auto.get("precision") or (m["precision"] if auto.get("chosen") == "onnxruntime" else "f32")
+            lines.append(f"  device auto chose {auto.get('chosen')} at {prec}: {auto['reason']}"
                          + (" (from the record)" if auto.get("source") == "record" else ""))
+            lines.append("  precision judged on: " + (auto.get("recorded_frames") or "no recorded frames")
+                         + (f"; {auto['reduced']}" if auto.get("reduced") else ""))
         for src, a in s["agreement_by_source"].items():
             lines.append(f"  {src}: {a['frames']} frames, label agreement mean {_pct(a['mean'])}, worst {_pct(a['worst'])}")
         gate = s.get("gate_comparable")

@@ -149,10 +149,14 @@ def test_an_engine_below_the_target_is_refused_and_not_counted():
                    latency_ms={"fp32": 100.0, "int8": 120.0, "fp32 openvino": 90.0, "int8 openvino": 50.0})
     assert r.openvino_met is False and r.refused_engines == ("openvino",)
     assert r.best_ms("int8") == 120.0 and r.best_ms("fp32") == 90.0 and r.faster is False
-    assert "BELOW the target, the runtime will not run it on OpenVINO" in r.summary()
+    assert "BELOW the contract's 99 %, the runtime will not run it on OpenVINO" in r.summary()
     assert "SLOWER than FP32" in r.summary()
     r.openvino = Trial((), (0.995, 0.991))
     assert r.openvino_met is True and r.refused_engines == () and r.best_ms("int8") == 50.0 and r.faster is True
+    # one rule: an engine is judged by the contract's figure, not by a stricter --min-agreement of the search
+    strict = Int8Report(target=0.995, final=Trial((), (0.996, 0.996)), openvino=Trial((), (0.992, 0.992)))
+    assert strict.met and strict.openvino_met is True and strict.refused_engines == ()
+    assert Int8Report(target=0.995, openvino=Trial((), (0.9899,))).refused_engines == ("openvino",)
     r.openvino, r.openvino_note = None, "RuntimeError: No suitable implementations."
     assert r.openvino_met is None and r.refused_engines == () and r.best_ms("int8") == 120.0
     assert "OpenVINO not measured: RuntimeError: No suitable implementations." in r.summary()
