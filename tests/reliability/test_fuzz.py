@@ -229,7 +229,8 @@ fault_choice = lambda table: st.one_of(st.none(), st.sampled_from(sorted(table))
 
 @pytest.fixture(scope="module")
 def seg(small_onnx) -> Segmenter:
-    return Segmenter(small_onnx, device="cpu", calibration=SMALL_CALIBRATION)
+    return Segmenter(small_onnx, device="cpu", calibration=SMALL_CALIBRATION,
+                     stream=False)  # unrelated frames, one scene again and again: not a stuck camera
 
 
 @pytest.fixture(scope="module")

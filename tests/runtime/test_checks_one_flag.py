@@ -19,7 +19,8 @@ from ..conftest import SMALL_CALIBRATION
 
 @pytest.fixture(scope="module")
 def seg(small_onnx):
-    return Segmenter(small_onnx, device="cpu", calibration=SMALL_CALIBRATION)
+    return Segmenter(small_onnx, device="cpu", calibration=SMALL_CALIBRATION,
+                     stream=False)  # unrelated frames, one scene again and again: not a stuck camera
 
 
 @pytest.fixture(scope="module")

@@ -20,7 +20,8 @@ pytestmark = pytest.mark.filterwarnings("ignore:the matrix subclass:PendingDepre
 
 @pytest.fixture(scope="module")
 def seg(small_onnx) -> Segmenter:
-    return Segmenter(small_onnx, device="cpu", calibration=SMALL_CALIBRATION)
+    return Segmenter(small_onnx, device="cpu", calibration=SMALL_CALIBRATION,
+                     stream=False)  # unrelated frames, one scene again and again: not a stuck camera
 
 
 @pytest.fixture(scope="module")

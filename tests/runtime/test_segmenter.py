@@ -24,7 +24,8 @@ from ..conftest import SMALL_CALIBRATION, SMALL_SIZE, reference_labels
 
 @pytest.fixture(scope="module")
 def seg(small_onnx) -> Segmenter:
-    return Segmenter(small_onnx, device="cpu", calibration=SMALL_CALIBRATION)
+    return Segmenter(small_onnx, device="cpu", calibration=SMALL_CALIBRATION,
+                     stream=False)  # unrelated frames, one scene again and again: not a stuck camera
 
 
 @pytest.fixture(scope="module")
