@@ -8,7 +8,8 @@ check, before registration) keeps a few statistics of the last frames and adds i
 (names in :mod:`flags`; the value is the frames the condition has held) to the frame's.
 
 The rules, on every :data:`STRIDE`-th pixel of every :data:`STRIDE`-th row of the checked
-frames (a few milliseconds a frame at the RealSense's 1280x720):
+frames (4 ms a frame at best at the RealSense's 1280x720 on a loaded 2-core x86 host, 0.4 ms
+on the test rig's 160x72; in the ``register`` stage's time):
 
 * **stuck** (``{m}_stuck``, per sensor: rgb, depth, thermal). A real camera's consecutive
   frames are never bit-identical, even of a still scene: sensor noise (RealSense colour and
@@ -34,9 +35,10 @@ frames (a few milliseconds a frame at the RealSense's 1280x720):
   rover that moves, a cloud or an exposure change breaks it). Thermal drifts where its median
   (finite, non-zero values) differs by at least :data:`DRIFT_C` degrees from that of a frame
   at most ``WINDOW - 1`` frames earlier that shows the same scene; RGB, depth and thermal
-  must all carry information in both. At a drift of 0.25 K a frame or more it is flagged
-  within the window; a slower one, or a sudden offset of 2 K or more, the same way once
-  the window spans it. The flag says the offset is moving *now*: once it stops, the frames
+  must all carry information in both. A drift of 0.6 K a frame is flagged on the 5th frame,
+  one of 0.23 K a frame (2 K over 9 frames) on the 10th; a slower one never (it is no faster
+  than the sun can warm the ground over ten frames of a slow replay); a sudden offset of 2 K
+  or more on the frame it comes. The flag says the offset is moving *now*: once it stops, the frames
   of the new offset fill the window and the flag clears (an offset that holds is left to
   the frame's out-of-distribution score). A moving rover's thermal changes with the terrain,
   so the rule needs still frames.

@@ -123,6 +123,14 @@ def test_a_thermal_offset_drifting_while_the_scene_holds_still_is_flagged(seg):
     assert first_flagged(flags, "thermal_drift") == 5 <= health.WINDOW
 
 
+@pytest.mark.parametrize(("rate", "frame"), [(0.23, 10), (0.2, None)])
+def test_the_slowest_drift_flagged_is_2_k_over_the_window(seg, rate, frame):
+    """0.23 K a frame reaches DRIFT_C over 9 frames: flagged on the 10th, the last the window
+    allows; 0.2 K a frame (1.8 K over the window) is never flagged."""
+    frames = [(s.rgb, s.depth, s.thermal + np.float32(rate * k)) for k, s in enumerate(STILL)]
+    assert first_flagged(run(seg, frames), "thermal_drift") == frame
+
+
 def test_a_sudden_thermal_offset_in_a_still_scene_is_flagged_at_once(seg):
     """+5 K from frame 4 on while nothing else changes: flagged on frame 4 against frames
     1-3 (4 frames spanned), and the flag clears once the window holds only the new offset."""
