@@ -9,9 +9,18 @@ that load, the creating thread read 1e-320 as 0, and a rig file's 1e308 translat
 which turns FTZ/DAZ on for the length of the call only (the calling thread computes its share
 of the graph too), so the flag speeds up inference without changing the embedding process.
 
-Linux with glibc (``fegetenv``/``fesetenv`` from libm); :func:`flushing` sets the bits on
-x86-64 only (the layout of glibc's ``fenv_t`` there: the 28-byte x87 environment, then the
-32-bit MXCSR). Elsewhere both are no-ops, and :data:`AVAILABLE` says so.
+On aarch64 flush-to-zero is one bit, FPCR.FZ (bit 24), which flushes denormal inputs and
+results of single and double precision alike (FTZ and DAZ in one). ONNX Runtime's
+``set_denormal_as_zero`` sets nothing there (its denormal code is x86-only; measured with
+onnxruntime 1.32's aarch64 wheel under emulation by tests/runtime/test_fpenv_aarch64.py:
+the creating thread's FPCR is the same after the load and after a run), so there the
+backend's :func:`flushing` is what flushes the calling thread, and only for the call.
+
+Linux with glibc (``fegetenv``/``fesetenv`` from libm): :func:`kept` saves and restores the
+whole ``fenv_t`` on any architecture (:data:`AVAILABLE`); :func:`flushing` sets the bits on
+x86-64 (the layout of glibc's ``fenv_t`` there: the 28-byte x87 environment, then the
+32-bit MXCSR) and aarch64 (glibc's ``fenv_t`` there is ``{unsigned int __fpcr, __fpsr}``:
+FPCR first), and is a no-op elsewhere (:data:`FLUSHES` says whether it flushes).
 """
 
 from __future__ import annotations
@@ -27,6 +36,9 @@ from contextlib import contextmanager
 _FENV_BYTES = 64
 #: Offset of MXCSR in glibc's x86-64 ``fenv_t``, and its FTZ (bit 15) and DAZ (bit 6) bits.
 _MXCSR_OFFSET, _FTZ_DAZ = 28, 0x8040
+#: Offset of FPCR in glibc's aarch64 ``fenv_t``, and its FZ bit (24; not in glibc's
+#: ``_FPU_RESERVED`` mask, so ``fesetenv`` writes it).
+_FPCR_OFFSET, _FPCR_FZ = 0, 1 << 24
 
 
 def _libm():
@@ -45,7 +57,12 @@ def _libm():
 _LIBM = _libm()
 #: Whether this platform's environment can be read and set here.
 AVAILABLE = _LIBM is not None
-_X86_64 = platform.machine().lower() in ("x86_64", "amd64")
+_MACHINE = platform.machine().lower()
+#: (offset of the 32-bit control register in ``fenv_t``, the bits that flush) on this machine.
+_FLUSH = {"x86_64": (_MXCSR_OFFSET, _FTZ_DAZ), "amd64": (_MXCSR_OFFSET, _FTZ_DAZ),
+          "aarch64": (_FPCR_OFFSET, _FPCR_FZ), "arm64": (_FPCR_OFFSET, _FPCR_FZ)}.get(_MACHINE)
+#: Whether :func:`flushing` flushes denormals here (x86-64 or aarch64, with glibc).
+FLUSHES = AVAILABLE and _FLUSH is not None
 
 
 def _get() -> ctypes.Array | None:
@@ -60,11 +77,14 @@ def _put(env: ctypes.Array | None) -> None:
         _LIBM[1](env)
 
 
-def _with_ftz_daz(env: ctypes.Array) -> ctypes.Array:
-    """A copy of the x86-64 environment ``env`` with MXCSR's FTZ and DAZ bits set."""
+def _flushed(env: ctypes.Array) -> ctypes.Array:
+    """A copy of the environment ``env`` with this machine's flush bits set (x86-64: MXCSR's
+    FTZ and DAZ; aarch64: FPCR's FZ)."""
+    assert _FLUSH is not None
+    offset, bits = _FLUSH
     flushed = ctypes.create_string_buffer(env.raw, _FENV_BYTES)
-    mxcsr = int.from_bytes(flushed.raw[_MXCSR_OFFSET:_MXCSR_OFFSET + 4], "little") | _FTZ_DAZ
-    ctypes.memmove(ctypes.addressof(flushed) + _MXCSR_OFFSET, mxcsr.to_bytes(4, "little"), 4)
+    word = int.from_bytes(flushed.raw[offset:offset + 4], sys.byteorder) | bits
+    ctypes.memmove(ctypes.addressof(flushed) + offset, word.to_bytes(4, sys.byteorder), 4)
     return flushed
 
 
@@ -80,13 +100,13 @@ def kept() -> Iterator[None]:
 
 @contextmanager
 def flushing(on: bool = True) -> Iterator[None]:
-    """FTZ/DAZ on the calling thread for the block (x86-64; ``on=False`` or elsewhere: nothing),
-    then the environment it had."""
-    env = _get() if on and _X86_64 else None
+    """Denormals flushed to zero on the calling thread for the block (x86-64: FTZ/DAZ;
+    aarch64: FPCR.FZ; ``on=False`` or elsewhere: nothing), then the environment it had."""
+    env = _get() if on and FLUSHES else None
     if env is None:
         yield
         return
-    _put(_with_ftz_daz(env))
+    _put(_flushed(env))
     try:
         yield
     finally:

@@ -280,15 +280,14 @@ def test_flush_denormals_and_what_it_does_to_the_calling_thread(small_onnx, flus
 
 
 def test_fpenv_flushes_for_the_block_only():
-    """``fpenv.flushing``: FTZ/DAZ inside the block (x86-64 with glibc), the caller's
-    environment after it, also when the block raises; ``kept`` undoes a change made inside."""
-    import platform
-
+    """``fpenv.flushing``: denormals flushed inside the block (x86-64's FTZ/DAZ, aarch64's
+    FPCR.FZ; glibc), the caller's environment after it, also when the block raises; ``kept``
+    undoes a change made inside."""
     from omniunet_edge import fpenv
 
     tiny = float("1e-320")
-    if not fpenv.AVAILABLE or platform.machine().lower() not in ("x86_64", "amd64"):
-        pytest.skip("fpenv sets FTZ/DAZ on x86-64 Linux only")
+    if not fpenv.FLUSHES:
+        pytest.skip("fpenv flushes on x86-64 and aarch64 Linux (glibc) only")
     assert tiny * 1.0 != 0.0
     with fpenv.flushing():
         assert tiny * 1.0 == 0.0
@@ -301,7 +300,7 @@ def test_fpenv_flushes_for_the_block_only():
     with fpenv.kept():
         with fpenv.flushing():
             pass
-        fpenv._put(fpenv._with_ftz_daz(fpenv._get()))  # a change left inside: kept() undoes it
+        fpenv._put(fpenv._flushed(fpenv._get()))  # a change left inside: kept() undoes it
         assert tiny * 1.0 == 0.0
     assert tiny * 1.0 != 0.0
 
