@@ -13,7 +13,8 @@ import pytest
 
 ROOT = Path(__file__).parents[2]
 JETSON = ROOT / "deploy" / "jetson"
-SCRIPTS = [*sorted(JETSON.glob("*.sh")), *(ROOT / "scripts" / n for n in ("setup", "extras", "lock", "check-latest")),
+SCRIPTS = [*sorted(JETSON.glob("*.sh")), *(ROOT / "scripts" / n for n in ("setup", "extras", "lock", "check-latest", "test-py310",
+                                                                "arm64", "test-aarch64")),
            ROOT / ".ci" / "run"]
 
 
