@@ -54,6 +54,7 @@ nav:
   - Replay a traverse: replay.md
   - "Relabel a campaign: omniunet-fleet": fleet.md
   - "Before flying: omniunet-check": check.md
+  - "A map that knows when it is wrong": confidence.md
   - Export: export.md
   - INT8 on the CPU: int8.md
   - Benchmark: benchmark.md

@@ -35,10 +35,10 @@ from .flops import count_graph, roofline
 from .host import Host, check_host
 from .profiles import BenchError, Mode, Profile, load_profile, measure_cpu_mode  # noqa: F401  (load_profile: bench.load_profile)
 from .records import (
-    Baseline, BaselineMemory, BenchRecord, Memory, ModelRecord, PeerRecord, Pipeline, ProfileRecord, ProjectionRecord,
+    Baseline, BaselineMemory, BenchRecord, Memory, ModelRecord, OursEngine, PeerRecord, Pipeline, ProfileRecord, ProjectionRecord,
     ProjectionUnavailable, Protocol, Ratio, Ratios, Setup, Summary,
 )
-from .peers import PEERS, peer_status
+from .peers import PEERS, REFERENCE_PEER, peer_status
 from .stats import pair_ratio
 from .table import format_table  # noqa: F401  (the run's printed table; re-exported for the CLI)
 from .workers import PeerRefused, Worker, start_ours, start_peer, start_torch
@@ -67,6 +67,9 @@ class Options:
     allow_mismatch: bool = False
     calibration: Path | None = None  # the rig of --pipeline's synthetic scene
     peers: tuple[str, ...] = ()  # peer engines to run beside ours (peers.PEERS)
+    #: The ONNX Runtime CPU row beside ours (:data:`.peers.REFERENCE_PEER`), whose labels every
+    #: agreement is measured against; the CLI turns it on for CPU profiles.
+    reference_row: bool = False
 
 
 @dataclass
@@ -85,7 +88,10 @@ class Measurement:
 
 
 def ort_device(profile: Profile) -> str:
-    return "cpu" if profile.kind == "cpu" else "auto"
+    """Ours' device: ``"auto"`` on every profile, what a user who takes the defaults runs (on a
+    CPU host the measured choice of engine and precision; the ONNX Runtime CPU provider is a
+    row of its own, :data:`.peers.REFERENCE_PEER`)."""
+    return "auto"
 
 
 def torch_device(profile: Profile) -> str:
@@ -183,7 +189,7 @@ def measure(profile: Profile, opts: Options, progress: Callable[[int], None] | N
         series = dict(zip(sides, timed))
         ours_info = ours.call("info")
         base_info = base.call("info") if base is not None else None
-        _finish_peers(peers)
+        ours_info["label_agreement"] = _finish_peers(peers)
     finally:
         for w in workers:
             w.stop()
@@ -196,11 +202,14 @@ def _start_peers(opts: Options, ours: Worker, workers: list[Worker], sides: dict
     """Start each available peer on ours' input (its labels kept for the agreement); one
     entry with the reason for each peer that cannot run here."""
     out: dict[str, dict] = {}
-    if not opts.peers:
+    names = list(opts.peers)
+    if opts.reference_row and REFERENCE_PEER not in names:
+        names.insert(0, REFERENCE_PEER)
+    if not names:
         return out
     image, modalities = ours.call("input")
     ours_labels = ours.call("labels")
-    for name in opts.peers:
+    for name in names:
         status = peer_status(name)
         if not status.available:
             out[name] = {"skipped": status.reason}
@@ -216,12 +225,21 @@ def _start_peers(opts: Options, ours: Worker, workers: list[Worker], sides: dict
     return out
 
 
-def _finish_peers(peers: dict[str, dict]) -> None:
+def _finish_peers(peers: dict[str, dict]) -> float | None:
+    """Each peer's labels against the reference row's (ONNX Runtime CPU, where it ran; else
+    ours'), its info; returns ours' agreement with the reference row (None where it did not run)."""
+    ref = peers.get(REFERENCE_PEER, {})
+    ref_labels = ref["worker"].call("labels") if "worker" in ref else None
+    ours_agreement = None
     for p in peers.values():
         if "worker" in p:
+            ours_labels = p.pop("ours_labels")
             labels = p["worker"].call("labels")
-            p["agreement"] = float(np.mean(labels == p.pop("ours_labels")))
+            p["agreement"] = float(np.mean(labels == (ours_labels if ref_labels is None else ref_labels)))
             p["info"] = p["worker"].call("info")
+            if ref_labels is not None:
+                ours_agreement = float(np.mean(ours_labels == ref_labels))
+    return ours_agreement
 
 
 def build_record(profile: Profile, mode: Mode, host: Host, on_profile_hardware: bool, info: ModelInfo,
@@ -250,6 +268,11 @@ def build_record(profile: Profile, mode: Mode, host: Host, on_profile_hardware: 
         memory=memory_record(m),
         projection=project(opts.model, mode, opts.precision),
         peers=peer_records(m),
+        ours_engine=OursEngine(engine=m.ours_info.get("engine", "onnxruntime"),
+                               precision=str(m.ours_info.get("precision", info.precision)),
+                               reason=m.ours_info.get("reason"), recorded_frames=m.ours_info.get("recorded_frames"),
+                               label_agreement=m.ours_info.get("label_agreement"),
+                               reference=REFERENCE_PEER if REFERENCE_PEER in m.peers else None),
     )
 
 

@@ -113,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
                        precision=args.precision, iterations=args.iterations, warmup=args.warmup,
                        baseline=args.baseline, pipeline=args.pipeline, control=args.control,
                        settle_s=args.settle, mode=args.mode, allow_mismatch=args.allow_mismatch,
-                       calibration=args.calibration, peers=tuple(args.peers))
+                       calibration=args.calibration, peers=tuple(args.peers), reference_row=profile.kind == "cpu")
         bar = _progress(args.warmup + args.iterations)
         try:
             record = run_benchmark(profile, host, opts, argv, progress=lambda i: bar.update(1))

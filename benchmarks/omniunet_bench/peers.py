@@ -40,10 +40,14 @@ PEERS = {
     "ort-openvino": ("ONNX Runtime, OpenVINO provider (device='openvino')", None),
     "runtime-openvino": ("the runtime's OpenVINO backend (backend='openvino', f32, parity-checked)", None),
     "runtime-openvino-bf16": ("the runtime's OpenVINO backend, precision='bf16' (agreement-gated)", None),
+    "onnxruntime-cpu": ("ONNX Runtime CPU provider (device='cpu', FP32 graph as exported)", None),
 }
+#: The row every CPU run has beside ours (``device="auto"``'s choice): ONNX Runtime's CPU
+#: provider, whose labels are the ones every row's agreement is measured against.
+REFERENCE_PEER = "onnxruntime-cpu"
 #: The peers that are the runtime's own backends: name -> (backend, device, OpenVINO precision).
 RUNTIME_PEERS = {"ort-openvino": ("onnxruntime", "openvino", "f32"), "runtime-openvino": ("openvino", "auto", "f32"),
-                 "runtime-openvino-bf16": ("openvino", "auto", "bf16")}
+                 "runtime-openvino-bf16": ("openvino", "auto", "bf16"), "onnxruntime-cpu": ("onnxruntime", "cpu", "f32")}
 
 
 @dataclass(frozen=True)
@@ -126,7 +130,7 @@ def _runtime_peer(conn, model_path: str, name: str, image, modalities, threads: 
                                openvino=OpenVINOConfig(precision=precision), flush_denormals=OWN_PROCESS_FLUSH_DENORMALS)
         version = f"via onnxruntime {ort.__version__}" if backend == "onnxruntime" else openvino_version()
         conn.send(("ok", {"compile_s": time.perf_counter() - t0, "version": version,
-                          "precision": getattr(session, "precision", "f32")}))
+                          "precision": getattr(session, "precision", session.info.precision)}))
     except ProviderError as exc:  # refused here: the gate, a precision this CPU lacks
         conn.send(("refused", str(exc)))
         return

@@ -357,7 +357,7 @@ class PeerRecord:
     version: str | None = None
     precision: str | None = None  # the engine's inference precision, as it reports it
     compile_s: float | None = None
-    label_agreement: float | None = None  # fraction of pixels whose label equals ours (ORT FP32)
+    label_agreement: float | None = None  # fraction of pixels whose label equals the ONNX Runtime CPU row's (else ours')
     stats: Summary | None = None
     ours_over_peer_median_pair: float | None = None
     peak_rss_mb: float | None = None
@@ -371,6 +371,27 @@ class PeerRecord:
     def from_dict(cls, d: Mapping[str, Any]) -> PeerRecord:
         d = dict(d)
         d["stats"] = _optional(Summary, d.get("stats"))
+        return cls(**d)
+
+
+@dataclass(frozen=True)
+class OursEngine:
+    """What ours ran on: ``device="auto"``'s choice (engine, precision, the reason it gave and
+    the frames that justified a reduced precision) and its label agreement with the
+    ``reference`` row (ONNX Runtime CPU, FP32 as exported; None where that row did not run)."""
+
+    engine: str
+    precision: str
+    reason: str | None = None
+    recorded_frames: str | None = None
+    label_agreement: float | None = None
+    reference: str | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        return _plain(self)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> OursEngine:
         return cls(**d)
 
 
@@ -401,12 +422,17 @@ class BenchRecord:
     #: Peer engines (``--peer``); the key is written only when there are some, so records
     #: made before peers existed read and write back unchanged.
     peers: tuple[PeerRecord, ...] = ()
+    #: What ours ran on (``device="auto"``'s choice); written only when known, so records
+    #: made before it read and write back unchanged.
+    ours_engine: OursEngine | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """The JSON object of schema ``omniunet-bench/1``, keys in the schema's order."""
         d = self._to_dict()
         if self.peers:
             d["peers"] = [p.to_dict() for p in self.peers]
+        if self.ours_engine is not None:
+            d["ours_engine"] = self.ours_engine.to_dict()
         return d
 
     def _to_dict(self) -> dict[str, Any]:
@@ -440,8 +466,9 @@ class BenchRecord:
     def from_dict(cls, d: Mapping[str, Any]) -> BenchRecord:
         if d.get("schema") != SCHEMA:
             raise ValueError(f"record schema {d.get('schema')!r}, expected {SCHEMA!r}")
-        expected = ["schema", *(f.name for f in fields(cls) if f.name != "peers")]
-        if sorted(k for k in d if k != "peers") != sorted(expected):
+        optional = ("peers", "ours_engine")
+        expected = ["schema", *(f.name for f in fields(cls) if f.name not in optional)]
+        if sorted(k for k in d if k not in optional) != sorted(expected):
             raise ValueError(f"record keys {sorted(d)}, expected {sorted(expected)}")
         return cls(
             created=d["created"],
@@ -463,6 +490,7 @@ class BenchRecord:
             memory=Memory.from_dict(d["memory"]),
             projection=_projection_from_dict(d["projection"]),
             peers=tuple(PeerRecord.from_dict(p) for p in d.get("peers", ())),
+            ours_engine=_optional(OursEngine, d.get("ours_engine")),
         )
 
     @classmethod

@@ -64,7 +64,7 @@ def format_table(record: BenchRecord) -> str:
         lines.append(row(f"baseline: torch eager fp32, {record.baseline.device} (here)", record.baseline.stats))
     if record.control is not None:
         lines.append(row("control: a second torch eager worker (here)", record.control))
-    lines.append(row(f"ours: ONNX Runtime {record.providers[0].replace('ExecutionProvider', '')} (here)", record.ours))
+    lines.append(row(f"ours: {ours_name(record)} (here)", record.ours))
     for p in record.peers:
         if p.stats is not None:
             lines.append(row(f"peer: {p.name} (here)", p.stats))
@@ -81,6 +81,11 @@ def format_table(record: BenchRecord) -> str:
         lines.append(projection_line(record))
     mem = record.memory
     base_mem = mem.baseline
+    oe = record.ours_engine
+    if oe is not None:
+        lines.append(f"ours ran {oe.engine} {oe.precision} (device='auto': {oe.reason or 'its own order'})"
+                     + (f"; label agreement with the ONNX Runtime CPU row {100 * oe.label_agreement:.2f} %"
+                        if oe.label_agreement is not None else ""))
     lines.append(f"peak RSS: ours {mem.ours_peak_rss_mb:.0f} MB"
                  + (f", baseline {base_mem.peak_rss_mb:.0f} MB" if base_mem is not None else "")
                  + (f", baseline GPU {base_mem.gpu_peak_mb:.0f} MB" if base_mem is not None and base_mem.gpu_peak_mb
@@ -92,8 +97,8 @@ def format_table(record: BenchRecord) -> str:
         if p.skipped is not None:
             lines.append(f"peer {p.name} skipped: {p.skipped}")
         else:
-            lines.append(f"peer {p.name} ({p.title}; OpenVINO {p.version}, inference precision {p.precision}):"
-                         f" label agreement with ours {100 * p.label_agreement:.2f} %, ours / peer"
+            lines.append(f"peer {p.name} ({p.title}; {p.version}, inference precision {p.precision}):"
+                         f" label agreement with {agreement_reference(record)} {100 * p.label_agreement:.2f} %, ours / peer"
                          f" {p.ours_over_peer_median_pair:.3f}, compile {p.compile_s:.1f} s, peak RSS {p.peak_rss_mb:.0f} MB")
     return "\n".join(lines)
 
@@ -144,18 +149,34 @@ def render(records: list[tuple[str, BenchRecord]]) -> str:
     return "\n".join(lines)
 
 
+def ours_name(record: BenchRecord) -> str:
+    """Ours' row name: the engine and precision it ran (``device="auto"``'s choice)."""
+    oe = record.ours_engine
+    if oe is None or oe.engine == "onnxruntime":
+        prec = "" if oe is None else f" {oe.precision}"
+        return f"ONNX Runtime {record.providers[0].replace('ExecutionProvider', '')}{prec}"
+    return f"{'OpenVINO' if oe.engine == 'openvino' else oe.engine} {oe.precision} (auto)"
+
+
+def agreement_reference(record: BenchRecord) -> str:
+    """What the peers' label agreement is measured against."""
+    oe = record.ours_engine
+    return "ONNX Runtime CPU" if oe is not None and oe.reference else "ours"
+
+
 def render_peers(records: list[tuple[str, BenchRecord]]) -> str:
     """One row per peer run beside ours (``--peer``), with ours from the same run."""
-    head = ("| record | model | engine | precision | mean ms | p99 ms | ours mean ms | ours/peer"
-            " | label agreement with ours |")
+    head = ("| record | model | engine | precision | mean ms | p99 ms | ours ran | ours mean ms | ours/peer"
+            " | label agreement |")
     lines = [head, "|---" * (head.count("|") - 1) + "|"]
     for name, r in records:
         for p in r.peers:
             if p.stats is None:
                 continue
             lines.append(f"| {name} | {r.model.height}x{r.model.width} {r.model.precision} | {p.title} | {p.precision}"
-                         f" | {p.stats.mean_ms:.1f} | {p.stats.p99_ms:.1f} | {r.ours.mean_ms:.1f}"
-                         f" | {_fmt(p.ours_over_peer_median_pair, '.3f')} | {100 * p.label_agreement:.2f} % |")
+                         f" | {p.stats.mean_ms:.1f} | {p.stats.p99_ms:.1f} | {ours_name(r)} | {r.ours.mean_ms:.1f}"
+                         f" | {_fmt(p.ours_over_peer_median_pair, '.3f')} | {100 * p.label_agreement:.2f} %"
+                         f" (with {agreement_reference(r)}) |")
     return "\n".join(lines)
 
 

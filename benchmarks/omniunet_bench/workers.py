@@ -29,7 +29,7 @@ log = logging.getLogger(__name__)
 
 
 def ours_worker(conn, model_path: str, device: str, pipeline: bool, rig: dict | None = None) -> None:
-    """The ONNX Runtime side: a Segmenter's session, run bare, and the whole pipeline
+    """Ours: a Segmenter's session (``device``: ``"auto"``, what a user gets), run bare, and the whole pipeline
     (on the synthetic scene of ``rig``, a ``Calibration.to_dict()``; default the built-in
     rig of the model's size)."""
     try:
@@ -71,8 +71,11 @@ def ours_worker(conn, model_path: str, device: str, pipeline: bool, rig: dict | 
         return {"total_ms": r.timings["total"], "stages": r.timings}
 
     def info() -> dict:
+        sel = session.selection or {}
         return {"providers": seg.providers, "node_assignment": seg.node_assignment(), "peak_rss_mb": peak_rss_mb(),
-                "model": seg.info.to_metadata(), "size": [h, w]}
+                "model": seg.info.to_metadata(), "size": [h, w], "engine": session.name,
+                "precision": getattr(session, "precision", seg.info.precision), "reason": sel.get("reason"),
+                "recorded_frames": sel.get("recorded_frames")}
 
     def labels():
         return session.run(image, modalities)[0]

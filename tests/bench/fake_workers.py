@@ -14,6 +14,8 @@ import os
 from pathlib import Path
 from types import SimpleNamespace
 
+import numpy as np
+
 from omniunet_bench.profiles import Mode
 
 DATA = Path(__file__).parent / "data"
@@ -40,6 +42,10 @@ class FakeWorker:
             return {"total_ms": stages["total"], "stages": stages}
         if cmd == "info":
             return self.info
+        if cmd == "input":
+            return None, None
+        if cmd == "labels":  # ours and the ONNX Runtime CPU row agree: a fake's map
+            return np.zeros((1, 720, 900), np.uint8)
         raise AssertionError(cmd)
 
     def stop(self) -> None:
@@ -48,7 +54,8 @@ class FakeWorker:
 
 # name -> (profile, precision, Options keyword arguments, host keyword arguments)
 CASES = {
-    "cpu_all_sides": ("cpu", "fp32", {"baseline": "torch", "control": True, "pipeline": True}, {}),
+    "cpu_all_sides": ("cpu", "fp32", {"baseline": "torch", "control": True, "pipeline": True, "reference_row": True},
+                      {}),
     "orin_mismatch_baseline_gpu": ("orin", "fp16", {"baseline": "torch", "mode": "25W", "allow_mismatch": True},
                                    {"gpu_name": "NVIDIA H100 80GB HBM3"}),
     "rtx2070_ours_pipeline": ("rtx2070", "fp32", {"pipeline": True}, {"gpu_name": "NVIDIA GeForce RTX 2070"}),
@@ -71,6 +78,12 @@ def install(bench, case: str, setattr=setattr):
     setattr(bench, "start_ours", lambda model, device, pipeline, rig=None: FakeWorker(
         "ours", 100.0, 3.5, {"providers": providers, "node_assignment": {p: 2 for p in providers},
                              "peak_rss_mb": 512.5}))
+    def start_peer(model, name, image, modalities):
+        w = FakeWorker(name, 90.0, 2.5, {"peak_rss_mb": 300.5})
+        w.ready = {"version": "via onnxruntime 1.32.0", "precision": "fp32", "compile_s": 0.5}
+        return w
+
+    setattr(bench, "start_peer", start_peer)
     setattr(bench, "start_torch", lambda model, ckpt, extra_modality, device, name="torch": FakeWorker(
         name, 150.0 if name == "torch" else 152.0, 4.25,
         {"peak_rss_mb": 700.25, "gpu_peak_mb": 300.5 if gpu else None, "device": device}))

@@ -161,7 +161,8 @@ def test_record_schema_table_and_format(tiny_720_onnx, tmp_path, monkeypatch):
     rec = bench.run_benchmark(load_profile("cpu"), host, opts, ["--device", "cpu"])
     assert isinstance(rec, BenchRecord)
     keys = {"schema", "created", "command", "versions", "host", "on_profile_hardware", "profile", "model", "providers",
-            "node_assignment", "protocol", "setup", "ours", "baseline", "control", "pipeline", "ratios", "memory", "projection"}
+            "node_assignment", "protocol", "setup", "ours", "baseline", "control", "pipeline", "ratios", "memory", "projection",
+            "ours_engine"}
     d = rec.to_dict()
     assert set(d) == keys and rec.schema == "omniunet-bench/1" and d["schema"] == "omniunet-bench/1"
     assert rec.ours.n == 2 and rec.baseline.stats.n == 2 and rec.pipeline.total.n == 2
@@ -169,8 +170,10 @@ def test_record_schema_table_and_format(tiny_720_onnx, tmp_path, monkeypatch):
     assert rec.pipeline.stages["register"].n == 2
     assert set(d["ratios"]) == {"ours_over_baseline_median_pair", "pipeline_over_bare_median_pair"}
     assert set(rec.ratios) == {Ratio.OURS_OVER_BASELINE, Ratio.PIPELINE_OVER_BARE}
-    assert rec.providers == ("CPUExecutionProvider",) and rec.protocol.interleaved == ("ours", "baseline", "pipeline")
-    assert d["providers"] == ["CPUExecutionProvider"]
+    # ours is device="auto"'s choice on this host: ONNX Runtime's CPU provider or the OpenVINO backend, named
+    assert rec.providers == {"onnxruntime": ("CPUExecutionProvider",), "openvino": ("OpenVINO:CPU",)}[
+        rec.ours_engine.engine] and rec.protocol.interleaved == ("ours", "baseline", "pipeline")
+    assert d["providers"] == list(rec.providers) and d["ours_engine"]["engine"] == rec.ours_engine.engine
     assert d["protocol"]["interleaved"] == ["ours", "baseline", "pipeline"]
     assert rec.memory.ours_peak_rss_mb > 0 and rec.memory.baseline.peak_rss_mb > 0
     assert rec.projection.kind.startswith("projection") and rec.projection.gflop > 0

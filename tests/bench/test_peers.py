@@ -71,7 +71,8 @@ def test_runtime_openvino_peer_skips_without_the_provider(small_onnx, monkeypatc
     assert rc == 0
     assert ("omniunet-bench: peer ort-openvino skipped: this onnxruntime has no OpenVINOExecutionProvider (install"
             " onnxruntime-openvino in place of onnxruntime (x86 Linux or Windows))") in capsys.readouterr().err.splitlines()
-    assert BenchRecord.from_json(out.read_text()).peers[0].stats is None
+    peers_ = {p.name: p for p in BenchRecord.from_json(out.read_text()).peers}
+    assert peers_["ort-openvino"].stats is None and peers_["onnxruntime-cpu"].stats is not None  # the CLI adds the ORT CPU row
 
 
 @pytest.mark.skipif(importlib.util.find_spec("openvino") is None, reason="OpenVINO is not installed here")
@@ -83,10 +84,32 @@ def test_the_runtimes_openvino_backend_runs_or_is_refused_and_the_run_goes_on(sm
     rc = cli.main(["--device", "cpu", "--model", str(small_onnx), "--peer", "runtime-openvino", "--iterations", "1",
                    "--warmup", "0", "--settle", "0", "--json", str(out)])
     assert rc == 0
-    (peer,) = BenchRecord.from_json(out.read_text()).peers
+    ref, peer = BenchRecord.from_json(out.read_text()).peers  # the CLI's ONNX Runtime CPU row first
+    assert ref.name == "onnxruntime-cpu" and peer.name == "runtime-openvino"
     if peer.skipped is not None:
         assert peer.skipped.startswith(f"refused: backend 'openvino' (f32) refused: OpenVINO's results on"
                                        f" {small_onnx.name} differ from ONNX Runtime CPU's")
         assert f"omniunet-bench: peer runtime-openvino skipped: {peer.skipped}" in capsys.readouterr().err.splitlines()
     else:
         assert peer.precision == "f32" and peer.label_agreement >= 0.999 and peer.stats.n == 1
+
+
+def test_ours_is_what_auto_runs_beside_an_onnxruntime_cpu_row(small_onnx, tmp_path, monkeypatch):
+    """The harness's ours is ``device="auto"``'s choice, named with its engine and precision;
+    the ONNX Runtime CPU provider is a row of its own, whose labels every agreement is
+    measured against (itself: 100 %); the record round-trips with what ours ran."""
+    monkeypatch.setenv("OMNIUNET_CACHE", str(tmp_path / "cache"))
+    opts = bench.Options(model=small_onnx, iterations=2, warmup=1, settle_s=0.0, reference_row=True)
+    rec = bench.run_benchmark(load_profile("cpu"), Host("test CPU", 2), opts, ["--device", "cpu"])
+    assert rec.protocol.interleaved == ("ours", "onnxruntime-cpu")
+    (ref,) = rec.peers
+    assert ref.name == "onnxruntime-cpu" and ref.label_agreement == 1.0 and ref.precision == "fp32"
+    oe = rec.ours_engine
+    assert oe.engine in ("onnxruntime", "openvino") and oe.reference == "onnxruntime-cpu"
+    assert oe.label_agreement is not None and 0.0 < oe.label_agreement <= 1.0
+    if oe.engine == "onnxruntime":
+        assert oe.label_agreement == 1.0 and oe.precision == "fp32"
+    text = bench.format_table(rec)
+    assert f"ours ran {oe.engine} {oe.precision} (device='auto': " in text
+    assert "label agreement with ONNX Runtime CPU 100.00 %" in text
+    assert BenchRecord.from_json(rec.to_json()) == rec and json.loads(rec.to_json())["ours_engine"]["engine"] == oe.engine

@@ -90,7 +90,7 @@ def test_run_benchmark_typed_parts(monkeypatch):
     assert isinstance(rec.projection, Roofline) and isinstance(rec.memory, Memory)
     assert list(rec.ratios) == [Ratio.OURS_OVER_BASELINE, Ratio.CONTROL_OVER_BASELINE, Ratio.PIPELINE_OVER_BARE]
     assert rec.memory.baseline.peak_rss_mb == 700.25 and rec.memory.baseline.gpu_peak_mb is None
-    assert rec.protocol.interleaved == ("ours", "baseline", "control", "pipeline")
+    assert rec.protocol.interleaved == ("ours", "baseline", "control", "onnxruntime-cpu", "pipeline")
     rec = fake_run(bench, "cpu_int8_ours_only", monkeypatch.setattr)
     assert rec.baseline is None and rec.control is None and rec.pipeline is None and rec.memory.baseline is None
     assert isinstance(rec.projection, ProjectionUnavailable) and "int8" in rec.projection.reason
