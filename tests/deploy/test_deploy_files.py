@@ -15,7 +15,7 @@ ROOT = Path(__file__).parents[2]
 JETSON = ROOT / "deploy" / "jetson"
 SCRIPTS = [*sorted(JETSON.glob("*.sh")), *(ROOT / "scripts" / n for n in ("setup", "extras", "lock", "check-latest", "test-py310",
                                                                 "arm64", "test-aarch64")),
-           ROOT / ".ci" / "run"]
+           ROOT / "deploy" / "gpu" / "bench-gpu.sh", ROOT / ".ci" / "run"]
 
 
 def test_shell_scripts_pass_shellcheck():
