@@ -155,3 +155,25 @@ def test_trained_says_what_it_checked_and_what_not():
     assert flat["trained"].status == FAILED and flat["trained"].message.startswith(
         "its maps carry no information on the check's frames: the softmax is near uniform (mean confidence 0.150")
     assert crits(untrained=True)["trained"].status == FAILED
+
+
+def test_the_summary_names_autos_engine_precision_and_evidence():
+    """omniunet-check says which engine and precision device="auto" chose and on which frames."""
+    from dataclasses import replace
+
+    r = report(list(crits().values()))
+    auto = {"chosen": "openvino", "precision": "bf16", "source": "record",
+            "reason": "openvino-bf16 was faster: fastest run 900.0 ms against 2400.0 ms of 5",
+            "recorded_frames": "4 frames recorded by the export (evidence frames F) in m.evidence.npz",
+            "reduced": "bf16/f16 judged on 4 frames recorded by the export (evidence frames F) in m.evidence.npz"}
+    text = replace(r, providers={"session": ["OpenVINO:CPU"], "auto_choice": auto}).format().splitlines()
+    assert ("  device auto chose openvino at bf16: openvino-bf16 was faster: fastest run 900.0 ms against 2400.0 ms"
+            " of 5 (from the record)") in text
+    assert ("  precision judged on: 4 frames recorded by the export (evidence frames F) in m.evidence.npz; bf16/f16"
+            " judged on 4 frames recorded by the export (evidence frames F) in m.evidence.npz") in text
+    none = {"chosen": "onnxruntime", "precision": None, "reason": "onnxruntime was faster", "recorded_frames": None,
+            "reduced": "staying at f32: the export of m.onnx recorded no frames (export it with --evidence-frames DIR)"}
+    text = replace(r, providers={"session": [CPU], "auto_choice": none}).format().splitlines()
+    assert "  device auto chose onnxruntime at fp32: onnxruntime was faster" in text
+    assert ("  precision judged on: no recorded frames; staying at f32: the export of m.onnx recorded no frames"
+            " (export it with --evidence-frames DIR)") in text
