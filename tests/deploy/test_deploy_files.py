@@ -14,7 +14,7 @@ import pytest
 ROOT = Path(__file__).parents[2]
 JETSON = ROOT / "deploy" / "jetson"
 SCRIPTS = [*sorted(JETSON.glob("*.sh")), *(ROOT / "scripts" / n for n in ("setup", "extras", "lock", "check-latest", "test-py310",
-                                                                "arm64", "test-aarch64")),
+                                                                "arm64", "test-aarch64", "test-aarch64-install")),
            ROOT / "deploy" / "gpu" / "bench-gpu.sh", ROOT / ".ci" / "run"]
 
 
