@@ -324,7 +324,9 @@ def export_onnx(
         from .precision import refuse_empty_evidence
 
         refuse_empty_evidence(int8_frames, evidence, cfg.modalities)
-    record_dir = evidence_frames if evidence_frames is not None else int8_frames
+    # the frames to record: --evidence-frames, else a lowering's own --int8-frames (an FP32 export
+    # never reads --int8-frames)
+    record_dir = evidence_frames if evidence_frames is not None else (int8_frames if precision != "fp32" else None)
     if evidence_frames is not None:
         from .precision import check_int8_frames, refuse_empty_evidence
 

@@ -242,7 +242,7 @@ def test_eval_without_depth_names_the_modalities(tmp_path, labelled, small_onnx,
     res = json.loads(out.read_text())
     assert res["modalities"] == ["rgb", "thermal"] and res["model_modalities"] == ["rgb", "depth", "thermal"]
     assert res["modality_images"] == {"rgb": 2, "thermal": 2}
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["c.png", "m.json", "set"]  # no temporaries
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["c.png", "c_reliability.png", "m.json", "set"]  # no temporaries
 
 
 def test_eval_full_set_reports_all_three(labelled, small_onnx, tmp_path, capsys):

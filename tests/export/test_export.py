@@ -235,6 +235,7 @@ def test_export_onnx_calibration_keyword_is_a_deprecated_alias(tmp_path, small_s
     frames = tmp_path / "frames"  # the model is written beside the frames, never into them
     frames.mkdir()
     monkeypatch.setattr(exporter, "_lower", lambda path, info, precision, h, w, frames, *a: lowered.append(frames))
+    monkeypatch.setattr(exporter, "_record", lambda tmp, out, info, directory, h, w, what: (None, info))  # empty folder
     from omniunet_export import precision
 
     monkeypatch.setattr(precision, "check_int8_frames", lambda directory, h, w: (2, None))  # an empty folder, passed on

@@ -93,18 +93,23 @@ def test_the_graph_written_is_the_one_reported(met, outlier_onnx, frames):
     # Timed on every engine here (OpenVINO where installed); faster means each on its fastest.
     on_openvino = "openvino" in engines_here()
     assert set(r.latency_ms) == {"fp32", "int8"} | ({"fp32 openvino", "int8 openvino"} if on_openvino else set())
-    assert r.faster == (min(v for k, v in r.latency_ms.items() if k.startswith("int8"))
+    # an engine below the INT8 rule (r.openvino_met False) is not counted among the INT8 graph's times
+    assert r.faster == (min(v for k, v in r.latency_ms.items() if k == "int8" or (k.startswith("int8") and r.openvino_met))
                         < min(v for k, v in r.latency_ms.items() if k.startswith("fp32")))
     assert ("SLOWER than FP32" in r.summary()) == (not r.faster)
     # The same graph on OpenVINO's own INT8 kernels, on the same held-out frames.
     if on_openvino:
         assert len(r.openvino.per_frame) == len(frames[1]) and all(0 <= a <= 1 for a in r.openvino.per_frame)
-        assert r.openvino_met is True and r.refused_engines == () and "on OpenVINO agreement" in r.summary()
+        # judged by the contract's figure against FP32 (one INT8 rule), not by this search's target of 0
+        from omniunet_export.int8 import ENGINE_TARGET
+
+        assert r.openvino_met is (r.openvino.mean >= ENGINE_TARGET) and "on OpenVINO agreement" in r.summary()
+        assert r.refused_engines == (() if r.openvino_met else ("openvino",))
     else:
         assert r.openvino is None and r.openvino_note == "OpenVINO is not installed" and r.refused_engines == ()
     d = r.to_dict()
     assert d["final"]["per_frame"] == list(r.final.per_frame) and d["met"] and d["faster_than_fp32"] == r.faster
-    assert d["refused_engines"] == [] and d["openvino_met"] == r.openvino_met
+    assert d["refused_engines"] == list(r.refused_engines) and d["openvino_met"] == r.openvino_met
 
 
 def test_the_runtime_runs_the_int8_graph_as_the_gate_measured_it(met, outlier_onnx, frames):

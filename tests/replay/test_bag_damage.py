@@ -250,7 +250,7 @@ def test_the_labelled_bag_is_a_good_ros_citizen(tmp_path, untrained_small):
     replay_bag(seg, tmp_path / "in", tmp_path / "out", namespace="rover")
     got = read_bag(tmp_path / "out")
     assert set(got) == {"/rover/raw_segmentation_mask", "/rover/colored_segmentation_mask", "/rover/confidence",
-                        "/rover/cost_map", "/rover/camera_info", "/diagnostics"}
+                        "/rover/cost_map", "/rover/unknown_mask", "/rover/camera_info", "/diagnostics"}
     (h, w), (x0, _), d = SMALL_CALIBRATION.output_size, SMALL_CALIBRATION.crop, SMALL_CALIBRATION.depth
     for (t_img, img), (t_info, info) in zip(got["/rover/raw_segmentation_mask"], got["/rover/camera_info"]):
         assert t_img == t_info and (info.height, info.width) == (img.height, img.width) == (h, w)
