@@ -96,7 +96,11 @@ def collect(records: list[tuple[str, BenchRecord]], rows: list[tuple[str, dict]]
         g = graphs.get(sha)
         ws = g.weights if g else UNTRAINED if r.model.untrained else "trained"
         agreement, refused = (1.0, False) if r.model.precision == "fp32" else (g.agreement, not g.met) if g else (None, False)
-        if agreement is not None:
+        oe = r.ours_engine
+        if oe is not None and oe.engine != "onnxruntime" and oe.label_agreement is not None:
+            # ours ran another engine (device="auto"'s choice): its own variant, at what it measured against ORT
+            add(sha, Point(ws, f"ours: {oe.engine} {oe.precision} (auto)", r.ours.mean_ms, oe.label_agreement, name))
+        elif agreement is not None:
             add(sha, Point(ws, f"ORT {r.model.precision.upper()}", r.ours.mean_ms, agreement, name, refused=refused))
         if r.baseline is not None:
             add(sha, Point(ws, TORCH, r.baseline.stats.mean_ms, 1.0, name))

@@ -31,7 +31,8 @@ def row(name: str, met: bool, host: str = XEON, sha_int8: str = "i" * 64, sha_fp
 
 def test_points_of_a_peer_record_and_weight_set_rows():
     records = [(p.name, BenchRecord.from_json(p.read_text())) for p in sorted(RESULTS.glob("*.json"))]
-    peer_rec = [(n, r) for n, r in records if r.peers and r.model.precision == "fp32"]
+    peer_rec = [(n, r) for n, r in records if r.peers and r.model.precision == "fp32" and r.baseline is not None
+                and (r.ours_engine is None or r.ours_engine.engine == "onnxruntime")]
     assert peer_rec, "the recorded peer run"
     name, rec = peer_rec[-1]  # the newest FP32 one: an older record of the same file is not drawn
     host = rec.host.cpu_model
@@ -53,6 +54,15 @@ def test_points_of_a_peer_record_and_weight_set_rows():
     _, points, _ = plot.collect(records, [("z.json", row("timm", met=True, host=host)), *rows], host=host)
     assert {p.source for p in points if "weight-set" in p.variant} == {"z.json"}  # the newer row (by name) of the set
     assert all(r.host.cpu_model == host for n, r in records if any(p.source == n for p in points))
+    # ours ran another engine (device="auto"'s choice): drawn as that variant, at what it measured against ORT
+    auto = [(n, r) for n, r in records if r.ours_engine is not None and r.ours_engine.engine == "openvino"]
+    assert auto, "the recorded run of ours on OpenVINO"
+    name, rec = auto[-1]
+    _, points, _ = plot.collect(records, [], host=rec.host.cpu_model)
+    by = {(p.variant, p.source): p for p in points}
+    oe = rec.ours_engine
+    pt = by[(f"ours: openvino {oe.precision} (auto)", name)]
+    assert (pt.ms, pt.agreement) == (rec.ours.mean_ms, oe.label_agreement) and ("ORT FP32", name) not in by
 
 
 def test_an_int8_record_takes_its_rows_agreement_and_weight_set():
