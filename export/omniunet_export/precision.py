@@ -121,7 +121,7 @@ def _checked_files(ds, i: str, size: tuple[int, int]):
             continue
         if arr.shape[:2] != (h, w):
             raise InputError(f"{path}: the {kind} frame is {arr.shape[0]}x{arr.shape[1]}, expected {h}x{w}"
-                             " (the model's input size; registered frames)")
+                             " (the model's input size; registered frames; --height/--width set the export's size)")
         try:
             if kind == "RGB":
                 check_rgb(arr, size)

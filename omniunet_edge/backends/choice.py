@@ -166,7 +166,7 @@ def candidates(ov_cls, path: Path, recorded, why: str, cfg: OpenVINOConfig, qdq:
     if recorded is None:
         return ["f32"], f"staying at f32: {why}"
     offered = [p for p in OPENVINO_PRECISIONS if p != "f32" and offers(cfg.device_type, p)]
-    return ["f32", *offered], (f"bf16/f16 judged on {recorded.describe()}" if offered
+    return ["f32", *offered], (f"{'/'.join(offered)} judged on {recorded.describe()}" if offered
                                else f"the {cfg.device_type} device here offers no reduced precision")
 
 
@@ -217,8 +217,8 @@ def choose(model_path: Path, make_ort, *, threads: int | None, openvino: OpenVIN
     ort = make_ort()
     reference = ort if ort.providers[0] == CPU else None
     recorded, why = recorded_frames.load(model_path, ort.info)
-    if recorded is None and ort.info.evidence is not None:
-        log.warning("device auto: %s: %s; reduced precisions are not tried", model_path.name, why)
+    if recorded is None:  # said once, with the measurement: later loads reuse the record
+        log.warning("device auto: %s; bf16 and f16 are not tried, %s stays at f32", why, model_path.name)
     precisions, reduced_note = candidates(OpenVINOBackend, model_path, recorded, why, openvino,
                                           getattr(ort, "qdq", False))
     tried: dict[str, Backend] = {}

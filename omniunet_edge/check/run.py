@@ -352,7 +352,8 @@ def run_check(opts: CheckOptions, *, host_root: Path = Path("/")) -> CheckReport
                      fallback=fb.to_dict() if fb is not None else None, fallback_known=fb is not None,
                      latency_p99_ms=timing["warm_p99_ms"], budget_ms=opts.budget_ms, trt_fp16=trt_fp16,
                      untrained=info.untrained, self_reference=self_reference, frames=frames_given,
-                     no_information=summary["maps"]["no_information"])
+                     no_information=summary["maps"]["no_information"],
+                     engine_precision=getattr(seg.session, "precision", None) if seg.session.name == "openvino" else None)
     import onnxruntime as ort
 
     return CheckReport(

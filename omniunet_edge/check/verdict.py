@@ -61,10 +61,15 @@ TENSORRT = "TensorrtExecutionProvider"
 CPU = "CPUExecutionProvider"
 
 
-def effective_precision(model_precision: str, primary_provider: str, trt_fp16: bool = True) -> str:
+def effective_precision(model_precision: str, primary_provider: str, trt_fp16: bool = True,
+                        engine_precision: str | None = None) -> str:
     """The precision the model under test is held to: its own, except an FP32 graph under
-    TensorRT with FP16 enabled, which TensorRT runs in FP16."""
+    TensorRT with FP16 enabled, which TensorRT runs in FP16, and an FP32 graph an engine runs
+    at a reduced precision (OpenVINO at bf16 or f16: ``engine_precision``, ``device="auto"``'s
+    choice), held to the FP16 export's figure, the one that choice was judged by."""
     if model_precision == "fp32" and primary_provider == TENSORRT and trt_fp16:
+        return "fp16"
+    if model_precision == "fp32" and engine_precision in ("bf16", "f16"):
         return "fp16"
     return model_precision
 
@@ -89,7 +94,7 @@ def _pct(x: float) -> str:
 def judge(summary: dict, *, precision: str, primary: str, fallback: dict | None, fallback_known: bool,
           latency_p99_ms: float | None, budget_ms: float | None, trt_fp16: bool = True,
           untrained: bool = False, self_reference: bool = False, frames: dict | None = None,
-          no_information: str | None = None) -> list[Criterion]:
+          no_information: str | None = None, engine_precision: str | None = None) -> list[Criterion]:
     """The criteria from the figures (:func:`compare.summarise`), the fallback
     (:meth:`assignment.Fallback.to_dict`) and the warm latency.
 
@@ -110,10 +115,12 @@ def judge(summary: dict, *, precision: str, primary: str, fallback: dict | None,
         trained = Criterion("trained", PASSED, "not marked UNTRAINED in its metadata, and its maps vary on the check's"
                             " frames (whether they are right is not judged: score it with omniunet-eval)")
     out = [trained]
-    held = effective_precision(precision, primary, trt_fp16)
+    held = effective_precision(precision, primary, trt_fp16, engine_precision)
     need = MIN_AGREEMENT[held]
     mean = summary["agreement"]["mean"]
-    why = f"{held} threshold" + (" (FP32 graph under TensorRT FP16)" if held != precision else "")
+    why = f"{held} threshold" + ("" if held == precision else
+                                 f" (FP32 graph run at {engine_precision} by {primary})" if engine_precision in ("bf16", "f16")
+                                 else " (FP32 graph under TensorRT FP16)")
     if self_reference:
         out.append(Criterion("agreement", NOT_MEASURED, "not measured: the model is its own reference on the CPU"
                              " provider, so agreement is 100 % by construction; give --reference FP32.onnx (the"
@@ -271,8 +278,8 @@ class CheckReport:
             prec = auto.get("precision") or (m["precision"] if auto.get("chosen") == "onnxruntime" else "f32")
             lines.append(f"  device auto chose {auto.get('chosen')} at {prec}: {auto['reason']}"
                          + (" (from the record)" if auto.get("source") == "record" else ""))
-            lines.append("  precision judged on: " + (auto.get("recorded_frames") or "no recorded frames")
-                         + (f"; {auto['reduced']}" if auto.get("reduced") else ""))
+            lines.append("  precision judged on: " + (auto.get("recorded_frames") or "no recorded frames"
+                                                         + (f"; {auto['reduced']}" if auto.get("reduced") else "")))
         for src, a in s["agreement_by_source"].items():
             lines.append(f"  {src}: {a['frames']} frames, label agreement mean {_pct(a['mean'])}, worst {_pct(a['worst'])}")
         gate = s.get("gate_comparable")

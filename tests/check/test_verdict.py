@@ -169,11 +169,25 @@ def test_the_summary_names_autos_engine_precision_and_evidence():
     text = replace(r, providers={"session": ["OpenVINO:CPU"], "auto_choice": auto}).format().splitlines()
     assert ("  device auto chose openvino at bf16: openvino-bf16 was faster: fastest run 900.0 ms against 2400.0 ms"
             " of 5 (from the record)") in text
-    assert ("  precision judged on: 4 frames recorded by the export (evidence frames F) in m.evidence.npz; bf16/f16"
-            " judged on 4 frames recorded by the export (evidence frames F) in m.evidence.npz") in text
+    assert "  precision judged on: 4 frames recorded by the export (evidence frames F) in m.evidence.npz" in text
     none = {"chosen": "onnxruntime", "precision": None, "reason": "onnxruntime was faster", "recorded_frames": None,
             "reduced": "staying at f32: the export of m.onnx recorded no frames (export it with --evidence-frames DIR)"}
     text = replace(r, providers={"session": [CPU], "auto_choice": none}).format().splitlines()
     assert "  device auto chose onnxruntime at fp32: onnxruntime was faster" in text
     assert ("  precision judged on: no recorded frames; staying at f32: the export of m.onnx recorded no frames"
             " (export it with --evidence-frames DIR)") in text
+
+
+def test_an_fp32_graph_openvino_runs_at_bf16_is_held_to_the_fp16_figure():
+    """device="auto" took bf16 by the FP16 export's 99.5 % on the recorded frames: the check
+    holds that run to the same figure, and says why; f32 stays at 99.9 %."""
+    assert effective_precision("fp32", "OpenVINO:CPU", engine_precision="bf16") == "fp16"
+    assert effective_precision("fp32", "OpenVINO:CPU", engine_precision="f32") == "fp32"
+    assert effective_precision("int8", "OpenVINO:CPU", engine_precision="bf16") == "int8"
+    s = summary()
+    s["agreement"] = {"mean": 0.997, "worst": 0.996}
+    got = crits(s, primary="OpenVINO:CPU", engine_precision="bf16")["agreement"]
+    assert got.status == "passed" and got.threshold == 0.995
+    assert got.message == ("label agreement with the CPU FP32 reference 99.70 % >= 99.50 % (fp16 threshold (FP32 graph"
+                           " run at bf16 by OpenVINO:CPU); worst frame 99.60 %)")
+    assert crits(s, primary="OpenVINO:CPU", engine_precision="f32")["agreement"].status == "failed"

@@ -172,7 +172,7 @@ def test_auto_judges_reduced_precisions_on_the_recorded_frames(exported, cache, 
 
 
 @needs_openvino
-def test_without_recorded_frames_auto_stays_at_f32_and_says_so(small_onnx, cache, monkeypatch):
+def test_without_recorded_frames_auto_stays_at_f32_and_says_so(small_onnx, cache, monkeypatch, caplog):
     tried = []
 
     def measure(backends, runs=choice.CHOICE_RUNS):
@@ -180,7 +180,10 @@ def test_without_recorded_frames_auto_stays_at_f32_and_says_so(small_onnx, cache
         return _times("onnxruntime")(backends, runs)
 
     monkeypatch.setattr(choice, "measure", measure)
+    caplog.set_level("WARNING")
     sel = open_backend(small_onnx, "auto").selection
+    assert ("device auto: the export of small.onnx recorded no frames (export it with --evidence-frames DIR); bf16"
+            " and f16 are not tried, small.onnx stays at f32") in [r.getMessage() for r in caplog.records]
     assert all(not n.startswith("openvino-") for n in [*sum(tried, []), *sel["refused"]])
     assert sel["reduced"] == ("staying at f32: the export of small.onnx recorded no frames (export it with"
                               " --evidence-frames DIR)")
