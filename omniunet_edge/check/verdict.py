@@ -122,9 +122,11 @@ def judge(summary: dict, *, precision: str, primary: str, fallback: dict | None,
                                  f" (FP32 graph run at {engine_precision} by {primary})" if engine_precision in ("bf16", "f16")
                                  else " (FP32 graph under TensorRT FP16)")
     if self_reference:
+        hint = ("an FP32 export has no other reference: on this CPU it is the reference itself, so check it on the"
+                " device's provider (--device tensorrt on the Jetson)" if precision == "fp32" else
+                "give --reference FP32.onnx (the export this model came from) or check on the device's provider")
         out.append(Criterion("agreement", NOT_MEASURED, "not measured: the model is its own reference on the CPU"
-                             " provider, so agreement is 100 % by construction; give --reference FP32.onnx (the"
-                             " export this model came from) or check on the device's provider", mean, need))
+                             f" provider, so agreement is 100 % by construction; {hint}", mean, need))
     elif mean is None:
         out.append(Criterion("agreement", FAILED, "no frame was compared", None, need))
     else:

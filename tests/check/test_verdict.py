@@ -117,7 +117,13 @@ def test_self_reference_untrained_and_unusable_frames():
     own = report(list(crits(self_reference=True).values()))
     assert own.verdict == NOT_VERIFIED and not own.fit and own.exit_code == 3 and not own.failed
     agreement = [c for c in own.criteria if c.name == "agreement"][0]
-    assert agreement.status == NOT_MEASURED and "--reference" in agreement.message
+    # an FP32 export has no other reference to give: the advice is the device's provider, not a file it lacks
+    assert agreement.status == NOT_MEASURED and agreement.message.endswith(
+        "an FP32 export has no other reference: on this CPU it is the reference itself, so check it on the device's"
+        " provider (--device tensorrt on the Jetson)")
+    int8 = {c.name: c for c in judge(summary(), precision="int8", primary=CPU, fallback=None, fallback_known=False,
+                                     latency_p99_ms=10.0, budget_ms=None, self_reference=True)}["agreement"]
+    assert "give --reference FP32.onnx (the export this model came from)" in int8.message
     assert own.format().splitlines()[-1].startswith(f"verdict: {NOT_VERIFIED}: agreement: not measured")
     back = CheckReport.from_json(own.to_json())
     assert back.verdict == NOT_VERIFIED and back.to_dict()["not_measured"] == own.to_dict()["not_measured"]
