@@ -63,7 +63,7 @@ def test_a_wrong_size_thermal_csv_is_named_with_both_sizes(no_work, tmp_path):
     np.savetxt(bad, np.zeros((H - 2, W)), delimiter=",", fmt="%.1f")
     msg = refused(no_work, tmp_path, int8_frames=root)
     assert msg == (f"int8 frames: {bad}: the thermal frame is {H - 2}x{W}, expected {H}x{W} (the model's input size;"
-                   " registered frames)")
+                   " registered frames; --height/--width set the export's size)")
     np.savetxt(bad, np.zeros((H, W)), delimiter=",", fmt="%.1f")
     (root / "depths" / "2d.csv").write_text("1,2\nx,y\n")  # unreadable: the reader names it
     assert f"{root / 'depths' / '2d.csv'}" in refused(no_work, tmp_path, int8_frames=root)

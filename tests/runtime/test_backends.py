@@ -514,7 +514,7 @@ def test_a_garbled_cached_blob_is_dropped_and_compiled_again(untrained_onnx, cac
     assert fresh.read_bytes() != garbled and sorted(p.name for p in blob.parent.iterdir()) == sorted(
         [fresh.name, "verified.json"])
     caplog.clear()
-    caplog.set_level("INFO")
+    caplog.set_level("INFO", logger="omniunet_edge")  # a CLI test earlier in the run may have set that logger's level
     again = OpenVINOBackend(untrained_onnx)
     assert again._from_cache and again.parity.passed
     assert any("the compile its gate verified" in r.getMessage() for r in caplog.records)
