@@ -26,8 +26,8 @@ import logging
 import math
 import statistics
 import time
-from datetime import datetime, timezone
 from dataclasses import replace
+from datetime import datetime, timezone
 from pathlib import Path
 
 from ..cache import openvino_dir
@@ -58,11 +58,13 @@ RECORD_MAX_BYTES = 64 * 1024
 REASON_MAX_CHARS = 2000
 
 
-def host_identity(threads: int, precision: str, root: Path = Path("/")) -> dict:
-    """:func:`.hostkey.host_identity` with the installed OpenVINO's version."""
+def host_identity(threads: int, precision: str, root: Path = Path("/"), reduced: bool = True) -> dict:
+    """:func:`.hostkey.host_identity` with the installed OpenVINO's version, and whether the
+    choice may take a reduced precision (``OpenVINOConfig.reduced``: a record made with it
+    on is never reused by a caller who turned it off)."""
     from .openvino import openvino_version
 
-    return _host_identity(threads, precision, root, openvino=openvino_version())
+    return {**_host_identity(threads, precision, root, openvino=openvino_version()), "openvino_reduced": reduced}
 
 
 def record_path(model_sha256: str, host: dict, cfg: OpenVINOConfig) -> Path:
@@ -152,8 +154,8 @@ def _write(path: Path, rec: dict) -> None:
         log.warning("cannot record the backend choice in %s: %s", path, getattr(exc, "reason", exc))
 
 
-def candidates(ov_cls, path: Path, recorded, why: str, cfg: OpenVINOConfig, qdq: bool) -> tuple[list[str], str]:
-    """The OpenVINO precisions ``device="auto"`` tries on ``path``, and what it says of the
+def candidates(recorded, why: str, cfg: OpenVINOConfig, qdq: bool) -> tuple[list[str], str]:
+    """The OpenVINO precisions ``device="auto"`` tries on a model, and what it says of the
     reduced ones: f32 always (the hint asked for where not f32); bf16 and f16 as well where
     the export recorded frames to judge them on (``recorded``), the device offers them and
     ``cfg.reduced`` allows it. An INT8 graph runs OpenVINO's integer kernels at f32's hint."""
@@ -196,7 +198,7 @@ def choose(model_path: Path, make_ort, *, threads: int | None, openvino: OpenVIN
     threads = threads or physical_cores()
     model_path = Path(model_path)
     sha = sha256_file(model_path)
-    host = host_identity(threads, openvino.precision)
+    host = host_identity(threads, openvino.precision, reduced=openvino.reduced)
     path = record_path(sha, host, openvino)
     rec = _read(path, sha, host)
     if rec is not None and rec["chosen"] == "onnxruntime":
@@ -219,8 +221,7 @@ def choose(model_path: Path, make_ort, *, threads: int | None, openvino: OpenVIN
     recorded, why = recorded_frames.load(model_path, ort.info)
     if recorded is None:  # said once, with the measurement: later loads reuse the record
         log.warning("device auto: %s; bf16 and f16 are not tried, %s stays at f32", why, model_path.name)
-    precisions, reduced_note = candidates(OpenVINOBackend, model_path, recorded, why, openvino,
-                                          getattr(ort, "qdq", False))
+    precisions, reduced_note = candidates(recorded, why, openvino, getattr(ort, "qdq", False))
     tried: dict[str, Backend] = {}
     refused: dict[str, str] = {}
     for p in precisions:

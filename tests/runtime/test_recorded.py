@@ -194,10 +194,13 @@ def test_without_recorded_frames_auto_stays_at_f32_and_says_so(small_onnx, cache
 def test_reduced_false_keeps_auto_at_f32(exported, cache, monkeypatch):
     from omniunet_edge.providers import OpenVINOConfig
 
+    monkeypatch.setattr(choice, "measure", _times("openvino-bf16"))
+    open_backend(exported, "auto")  # a record that may have taken bf16 ...
     monkeypatch.setattr(choice, "measure", _times("onnxruntime"))
     sel = open_backend(exported, "auto", openvino=OpenVINOConfig(reduced=False)).selection
+    assert sel["source"] == "measured"  # ... is never reused with reduced=False: its own record
     assert sel["reduced"] == "reduced precisions not tried (OpenVINOConfig.reduced=False)"
-    assert set(sel["figures"]) <= {"onnxruntime", "openvino"}
+    assert set(sel["figures"]) <= {"onnxruntime", "openvino"} and sel["host"]["openvino_reduced"] is False
 
 
 def test_the_figures_each_gate_needs():
