@@ -161,4 +161,4 @@ def test_the_readme_keeps_the_ci_command():
     own; the Python 3.10 job, scripts/test-py310, follows it)."""
     ci = "scripts/setup && .venv/bin/python -m pytest -q"
     assert ci in (ROOT / ".ci" / "run").read_text(encoding="utf-8").splitlines()
-    assert ci + "                # tests (what .ci/run runs, then the 3.10 job)" in README.read_text(encoding="utf-8")
+    assert ci + "                # tests (what .ci/run runs, then the 3.10 and aarch64 jobs)" in README.read_text(encoding="utf-8")
