@@ -230,16 +230,14 @@ def _finish_peers(peers: dict[str, dict]) -> float | None:
     ours'), its info; returns ours' agreement with the reference row (None where it did not run)."""
     ref = peers.get(REFERENCE_PEER, {})
     ref_labels = ref["worker"].call("labels") if "worker" in ref else None
-    ours_agreement = None
+    ours_labels = None
     for p in peers.values():
         if "worker" in p:
-            ours_labels = p.pop("ours_labels")
+            ours_labels = p.pop("ours_labels")  # the same array in every entry: ours' labels on the input
             labels = p["worker"].call("labels")
             p["agreement"] = float(np.mean(labels == (ours_labels if ref_labels is None else ref_labels)))
             p["info"] = p["worker"].call("info")
-            if ref_labels is not None:
-                ours_agreement = float(np.mean(ours_labels == ref_labels))
-    return ours_agreement
+    return None if ref_labels is None else float(np.mean(ours_labels == ref_labels))
 
 
 def build_record(profile: Profile, mode: Mode, host: Host, on_profile_hardware: bool, info: ModelInfo,

@@ -33,6 +33,7 @@ from omniunet_edge import contract
 from omniunet_edge.contract import ModelInfo, TerrainClass
 from omniunet_edge.errors import ExportError
 from omniunet_edge.files import within
+from omniunet_edge.onnxfile import with_metadata
 from omniunet_edge.sample import rig_for
 
 from . import __version__
@@ -419,10 +420,15 @@ def _record(tmp: Path, out: Path, info: ModelInfo, directory: Path | None, heigh
                                source)
     del sess
     info = replace(info, evidence=ev)
-    proto = onnx.load(str(tmp))
-    del proto.metadata_props[:]
-    onnx.helper.set_model_props(proto, info.to_metadata())
-    onnx.save(proto, str(tmp), save_as_external_data=False)
+    # one metadata entry more: appended to the verified file's bytes (onnxfile.with_metadata),
+    # not a second parse and save of the whole graph
+    stamped = tmp.with_name(tmp.name + ".evidence")
+    try:
+        with stamped.open("wb") as f:
+            with_metadata(tmp, f, {contract.KEY_EVIDENCE: info.to_metadata()[contract.KEY_EVIDENCE]})
+        os.replace(stamped, tmp)
+    finally:
+        stamped.unlink(missing_ok=True)
     return data, info
 
 

@@ -261,11 +261,11 @@ def choose(model_path: Path, make_ort, *, threads: int | None, openvino: OpenVIN
     for name, b in tried.items():
         if b is not winner:
             b.free()
+    gates = {n: b.parity.to_dict() for n, b in tried.items()}
     rec = {**base, "chosen": winner.name, "candidate": chosen,
            "precision": None if chosen == "onnxruntime" else winner.precision, "figures": figures,
            "providers": {"onnxruntime": ort.providers, **{n: b.providers for n, b in tried.items()}},
-           "openvino_parity": tried[_name(precisions[0])].parity.to_dict() if _name(precisions[0]) in tried else None,
-           "gates": {n: b.parity.to_dict() for n, b in tried.items()},
+           "openvino_parity": gates.get(_name(precisions[0])), "gates": gates,
            "openvino_precision": None if chosen == "onnxruntime" else winner.precision, "reason": reason}
     _write(path, rec)
     return _chosen(winner, rec, "measured", path)
